@@ -1,0 +1,38 @@
+"""The root config schema, registered in Hydra's ConfigStore at import time.
+
+Every YAML file under conf/ is merged onto these dataclasses, so a misspelt key or a
+value of the wrong type fails when the config is composed, with Hydra's message naming
+the key, before any work starts.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from hydra.core.config_store import ConfigStore
+
+from phase_rl.data.config import DataConfig
+from phase_rl.envs.config import KuramotoEnvConfig
+from phase_rl.modules.config import EstimatorConfig
+from phase_rl.trainers.config import TrainerConfig
+from phase_rl.transforms.config import TransformsConfig
+
+
+@dataclass
+class Config:
+    """One run: which stages to run, on which data, with which model, env and trainers."""
+
+    name: str = "default"
+    stages: list[str] = field(default_factory=lambda: ["estimator_eval", "dqn_eval", "closed_loop"])
+    seed: int = 0
+    device: str = "cpu"
+    threads: int = 1  # torch intra-op threads
+    progress: bool = True
+    data: DataConfig = field(default_factory=DataConfig)
+    model: EstimatorConfig = field(default_factory=EstimatorConfig)
+    env: KuramotoEnvConfig = field(default_factory=KuramotoEnvConfig)
+    transforms: TransformsConfig = field(default_factory=TransformsConfig)
+    trainer: TrainerConfig = field(default_factory=TrainerConfig)
+
+
+ConfigStore.instance().store(name="base_config", node=Config)

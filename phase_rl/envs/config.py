@@ -1,0 +1,28 @@
+"""Config schema of the Kuramoto env group; ``hydra.utils.instantiate`` builds the env."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+
+@dataclass
+class KuramotoEnvConfig:
+    """M oscillators, one of them (``controlled``) driven by the agent's frequency changes."""
+
+    _target_: str = "phase_rl.envs.KuramotoEnv"
+    name: str = "group1"
+    natural_frequencies: list[float] = field(
+        default_factory=lambda: [4.2568, 4.3143, 4.6691, 4.2951, 4.3623, 2.9433, 4.2184]
+    )  # rad/s, the uncontrolled oscillators
+    coupling: float = 1.25 / 7
+    sigma_omega: float = 0.1  # rad/s, std of the per-step frequency noise
+    adjacency: Any = "complete"  # "complete", "ring" or an explicit M x M matrix
+    actions: list[float] = field(default_factory=lambda: [round(-0.5 + 0.1 * i, 1) for i in range(11)])
+    omega_min: float = 0.5
+    omega_max: float = 8.0
+    agent_initial_frequency: float | None = None  # None: the group's mean natural frequency
+    dt: float = 0.01
+    integrator: str = "rk4"  # "euler" or "rk4"
+    control_period: float = 0.1
+    episode_length_s: float = 30.0

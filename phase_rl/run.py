@@ -1,0 +1,54 @@
+"""What every run shares: its directory, its results and the artifacts stages hand on."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger("phase_rl")
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` via a temporary file in the same folder, then rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as handle:
+            handle.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def deep_merge(into: dict, update: dict) -> dict:
+    for key, value in update.items():
+        if isinstance(value, dict) and isinstance(into.get(key), dict):
+            deep_merge(into[key], value)
+        else:
+            into[key] = value
+    return into
+
+
+@dataclass
+class Run:
+    """A run directory with its ``results.json``, and artifacts handed from stage to stage."""
+
+    dir: Path
+    results: dict[str, Any] = field(default_factory=dict)
+    artifacts: dict[str, Any] = field(default_factory=dict)
+
+    def path(self, *parts: str) -> Path:
+        target = self.dir.joinpath(*parts)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        return target
+
+    def record(self, results: dict[str, Any]) -> None:
+        """Merge ``results`` into results.json (written at once, atomically)."""
+        deep_merge(self.results, results)
+        atomic_write_text(self.dir / "results.json", json.dumps(self.results, indent=2, sort_keys=True) + "\n")

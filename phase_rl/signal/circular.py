@@ -1,0 +1,42 @@
+"""Circular quantities: wrapping, the circular error, and its summaries."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+
+def wrap(phase: torch.Tensor) -> torch.Tensor:
+    """Wrap radians to (-pi, pi]."""
+    wrapped = torch.remainder(phase + math.pi, 2 * math.pi) - math.pi
+    return torch.where(wrapped == -math.pi, torch.full_like(wrapped, math.pi), wrapped)
+
+
+def circular_error(estimate: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """|angle(exp(j(target - estimate)))| in [0, pi], elementwise; NaN where either is NaN."""
+    return wrap(target - estimate).abs()
+
+
+def per_trajectory_error(error: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean error over the time axis of ``error [..., T]`` where ``mask`` is True.
+
+    Rows with no scored sample give NaN.
+    """
+    mask = mask & torch.isfinite(error)
+    total = torch.where(mask, error, torch.zeros_like(error)).sum(-1)
+    count = mask.sum(-1)
+    return torch.where(count > 0, total / count.clamp(min=1), torch.full_like(total, float("nan")))
+
+
+def set_summary(per_trajectory: torch.Tensor) -> dict[str, float]:
+    """Mean ± std (population std, as the paper) over trajectories, ignoring NaN rows."""
+    values = per_trajectory[torch.isfinite(per_trajectory)].double()
+    if values.numel() == 0:
+        return {"mean": float("nan"), "std": float("nan"), "n": 0}
+    return {"mean": values.mean().item(), "std": values.std(unbiased=False).item(), "n": int(values.numel())}
+
+
+def order_parameter(phases: torch.Tensor) -> torch.Tensor:
+    """Kuramoto order parameter r = |mean_i exp(j theta_i)| over the last axis."""
+    return torch.sqrt(torch.cos(phases).mean(-1) ** 2 + torch.sin(phases).mean(-1) ** 2)

@@ -1,0 +1,69 @@
+"""Entry point: ``python -m phase_rl.train +experiment=NAME [overrides]``.
+
+A run is a list of stages (``stages`` in the config) executed in order in one Hydra
+run directory; each stage records its metrics into ``results.json`` there.
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import sys
+from pathlib import Path
+
+import hydra
+import torch
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+
+import phase_rl.config  # noqa: F401  (registers the schemas)
+from phase_rl.errors import PhaseRLError
+from phase_rl.run import Run, atomic_write_text
+
+log = logging.getLogger("phase_rl")
+
+CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
+
+STAGES = {
+    "estimator": "phase_rl.trainers.supervised:train_estimator",
+    "estimator_eval": "phase_rl.trainers.evaluation:evaluate_estimator",
+    "dqn": "phase_rl.trainers.dqn:train_dqn",
+    "dqn_eval": "phase_rl.trainers.dqn_eval:evaluate_agents",
+    "closed_loop": "phase_rl.trainers.closed_loop:run_closed_loop",
+}
+
+
+def resolve_stage(name: str):
+    if name not in STAGES:
+        raise PhaseRLError(f"stages: unknown stage {name!r}; known: {', '.join(STAGES)}")
+    module, function = STAGES[name].split(":")
+    return getattr(importlib.import_module(module), function)
+
+
+def run_stages(cfg: DictConfig, run_dir: Path) -> Run:
+    """Run every stage of ``cfg.stages`` in ``run_dir``; returns the finished Run."""
+    stages = [resolve_stage(name) for name in cfg.stages]
+    torch.manual_seed(cfg.seed)
+    torch.set_num_threads(cfg.threads)
+    run = Run(dir=run_dir)
+    atomic_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
+    run.record({"name": cfg.name, "stages": list(cfg.stages)})
+    for name, stage in zip(cfg.stages, stages):
+        log.info("stage %s", name)
+        stage(cfg, run)
+    return run
+
+
+@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")
+def main(cfg: DictConfig) -> None:
+    run_dir = Path(HydraConfig.get().runtime.output_dir)
+    try:
+        run_stages(cfg, run_dir)
+    except PhaseRLError as error:
+        print(f"error: {error}", file=sys.stderr)
+        sys.exit(2)
+    print(f"run directory: {run_dir}")
+
+
+if __name__ == "__main__":
+    main()

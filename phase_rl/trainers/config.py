@@ -1,0 +1,80 @@
+"""Config schemas of the trainer group: supervised (estimator) and DQN (agent)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass
+class SupervisedConfig:
+    """Supervised training of the estimator: MSE on (sin, cos), Adam (paper: 10 epochs, batch 32)."""
+
+    epochs: int = 10
+    batch_size: int = 32
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    windows_per_epoch: int | None = None  # None: every window of the training set once
+    calibration: str = "trajectory"  # "trajectory" or "mixed" (also random first-l buffers)
+    buffer_samples: list[int] = field(default_factory=lambda: [10, 20, 50, 100, 200, 300])
+    logger: str = "csv"  # a torchrl logger: csv, tensorboard
+    log_every: int = 200
+    checkpoint: str | None = None  # where to also copy the best checkpoint (e.g. the shipped one)
+
+
+@dataclass
+class EvaluationConfig:
+    """Online evaluation of an estimator, as the paper does it, plus baselines."""
+
+    checkpoint: str | None = None  # None: the run's own (after training) or the shipped one
+    buffer_samples: list[int] = field(default_factory=lambda: [10, 20, 50, 100, 200, 300])
+    score_from_s: float = 3.0  # every estimator and every l is scored from the same sample
+    score_edge_s: float = 1.0  # and not in the last second (Hilbert edge effects of the labels)
+    baselines: list[str] = field(default_factory=lambda: ["phase_portrait", "echt", "afo"])
+    figure_trajectories: int = 1
+
+
+@dataclass
+class DQNConfig:
+    """DQN on the Kuramoto env (TorchRL Collector + replay buffer + DQNLoss)."""
+
+    total_frames: int = 300_000
+    frames_per_batch: int = 1000
+    num_envs: int = 16
+    num_collectors: int = 1
+    buffer_size: int = 100_000
+    batch_size: int = 128
+    utd_ratio: int = 1
+    lr: float = 1e-3
+    gamma: float = 0.99
+    double_dqn: bool = True
+    target_update: str = "soft"  # "soft" or "hard"
+    tau: float = 0.005
+    hard_update_interval: int = 1000
+    eps_init: float = 1.0
+    eps_end: float = 0.05
+    annealing_frames: int = 100_000
+    hidden_sizes: list[int] = field(default_factory=lambda: [128, 64])
+    init_random_frames: int = 5000
+    logger: str = "csv"
+    log_every: int = 10
+    checkpoint: str | None = None  # where to also copy the final checkpoint (e.g. the shipped one)
+
+
+@dataclass
+class DQNEvalConfig:
+    """Evaluation of agents: trials x duration on fixed seeds, against baselines."""
+
+    checkpoints: dict[str, str] = field(default_factory=dict)  # group -> path; empty: the shipped ones
+    groups: list[str] = field(default_factory=lambda: ["group1", "group2"])
+    trials: int = 5
+    duration_s: float = 30.0
+    seed: int = 1000
+    baselines: list[str] = field(default_factory=lambda: ["no_agent", "fixed", "kuramoto", "phase_locking"])
+
+
+@dataclass
+class TrainerConfig:
+    supervised: SupervisedConfig = field(default_factory=SupervisedConfig)
+    evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+    dqn: DQNConfig = field(default_factory=DQNConfig)
+    dqn_eval: DQNEvalConfig = field(default_factory=DQNEvalConfig)

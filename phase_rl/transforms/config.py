@@ -1,0 +1,24 @@
+"""Config schema of the transforms group: the chain between the env and the agent."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass
+class MotionConfig:
+    reference: str = "test:0"  # a recording path, or "<split>:<index>" of the dataset
+    noise: float = 0.1
+    noise_unit: str = "mm"
+
+
+@dataclass
+class TransformsConfig:
+    """Which phases the agent sees: ``phase`` (true) or ``phase_est`` (estimated from motion)."""
+
+    name: str = "true_phase"
+    phase_key: str = "phase"
+    estimated: bool = False  # add MotionSynthesis -> CalibrationBuffer -> PhaseEstimator
+    motion: MotionConfig = field(default_factory=MotionConfig)
+    calibration_samples: int = 3
+    checkpoint: str | None = None  # estimator checkpoint; None: the shipped one
