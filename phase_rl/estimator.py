@@ -1,0 +1,259 @@
+"""Online phase estimation: the one streaming step, and the API built on it.
+
+:func:`estimator_step` advances a batch of trajectories by one calibrated sample:
+feature step -> normalisation -> window (or carried LSTM state) -> network -> phase.
+The offline evaluation (:func:`stream_phases`), :class:`OnlinePhaseEstimator` and the
+env's ``PhaseEstimator`` transform all call it, so they cannot disagree.
+
+During a gap (NaN samples) and until ``w`` valid samples have come back, the output is
+extrapolated at the recently estimated frequency and flagged ``measured = False``;
+before the first estimate (warm-up) it is NaN.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import numpy as np
+import torch
+
+from phase_rl.data.trajectory import Trajectory
+from phase_rl.errors import PhaseRLError
+from phase_rl.modules.estimator import TrainedEstimator, sincos_to_phase
+from phase_rl.signal.calibration import Calibration
+from phase_rl.signal.circular import wrap
+from phase_rl.signal.features import FEATURE_DIM, FeatureConfig, FeatureState, feature_step, features_offline
+
+FREQUENCY_TIME_CONSTANT_S = 0.5  # smoothing of the phase increment used to extrapolate gaps
+DTYPE = torch.float32
+
+
+@dataclass
+class StreamState:
+    """Everything an estimator remembers about each of ``N`` trajectories."""
+
+    features: FeatureState
+    window: torch.Tensor  # [N, w, 6] last normalised feature vectors
+    run: torch.Tensor  # [N] consecutive valid samples so far
+    hidden: torch.Tensor  # [layers, N, H] streaming LSTM state
+    cell: torch.Tensor  # [layers, N, H]
+    phase: torch.Tensor  # [N] last output (NaN before the first)
+    increment: torch.Tensor  # [N] smoothed phase increment per sample (NaN until known)
+    measured: torch.Tensor  # [N] was the last output measured (not extrapolated)
+
+    @classmethod
+    def initial(cls, estimator: TrainedEstimator, n: int, device=None) -> "StreamState":
+        cfg = estimator.config
+        device = device or next(estimator.parameters()).device
+        lstm_shape = (cfg.num_layers, n, cfg.hidden_size)
+        return cls(
+            features=FeatureState.initial((n,), cfg.features, DTYPE, device),
+            window=torch.zeros(n, cfg.window, FEATURE_DIM, dtype=DTYPE, device=device),
+            run=torch.zeros(n, dtype=torch.long, device=device),
+            hidden=torch.zeros(lstm_shape, dtype=DTYPE, device=device),
+            cell=torch.zeros(lstm_shape, dtype=DTYPE, device=device),
+            phase=torch.full((n,), float("nan"), dtype=DTYPE, device=device),
+            increment=torch.full((n,), float("nan"), dtype=DTYPE, device=device),
+            measured=torch.zeros(n, dtype=torch.bool, device=device),
+        )
+
+    def reset_where(self, mask: torch.Tensor, estimator: TrainedEstimator) -> None:
+        """Reset, in place, the trajectories where ``mask [N]`` is True."""
+        fresh = StreamState.initial(estimator, mask.numel(), mask.device)
+        self.features.reset_where(mask, estimator.config.features)
+        for f in fields(self):
+            if f.name == "features":
+                continue
+            old, new = getattr(self, f.name), getattr(fresh, f.name)
+            if f.name in ("hidden", "cell"):
+                setattr(self, f.name, torch.where(mask.view(1, -1, 1), new, old))
+            else:
+                setattr(self, f.name, torch.where(mask.view((-1,) + (1,) * (old.dim() - 1)), new, old))
+
+
+@torch.no_grad()
+def estimator_step(
+    estimator: TrainedEstimator, state: StreamState, calibrated: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, StreamState]:
+    """Advance by one calibrated sample ``[N, 3]`` (metres, NaN = occluded).
+
+    Returns the phase ``[N]`` (NaN during warm-up), whether it was measured by the network
+    (False while extrapolating through a gap) ``[N]``, and the new state.
+    """
+    cfg = estimator.config
+    features, valid, feature_state = feature_step(state.features, calibrated.to(DTYPE), estimator.rate, cfg.features)
+    features = estimator.normalise(features)
+    run = torch.where(valid, state.run + 1, torch.zeros_like(state.run))
+    ready = valid & (run >= cfg.window)
+    hidden, cell = state.hidden, state.cell
+    if cfg.streaming:
+        restart = (run == 1).view(1, -1, 1)
+        h0 = torch.where(restart, torch.zeros_like(hidden), hidden)
+        c0 = torch.where(restart, torch.zeros_like(cell), cell)
+        output, (h1, c1) = estimator.network(features.unsqueeze(1), (h0, c0))
+        keep = valid.view(1, -1, 1)
+        hidden, cell = torch.where(keep, h1, hidden), torch.where(keep, c1, cell)
+        window = state.window
+        sincos = output[:, -1]
+    else:
+        shifted = torch.cat([state.window[:, 1:], features.unsqueeze(1)], 1)
+        window = torch.where(valid.view(-1, 1, 1), shifted, state.window)
+        sincos = estimator.network.window_output(window)
+    network_phase = sincos_to_phase(sincos)
+
+    alpha = 1.0 - math.exp(-1.0 / (FREQUENCY_TIME_CONSTANT_S * estimator.rate))
+    step = wrap(network_phase - state.phase)
+    both = ready & state.measured
+    smoothed = torch.where(torch.isnan(state.increment), step, state.increment + alpha * (step - state.increment))
+    increment = torch.where(both, smoothed, state.increment)
+    extrapolated = wrap(state.phase + torch.nan_to_num(state.increment))
+    phase = torch.where(ready, network_phase, extrapolated)
+
+    new_state = StreamState(feature_state, window, run, hidden, cell, phase, increment, ready)
+    return phase, ready, new_state
+
+
+def trajectory_features(calibrated: torch.Tensor, rate: float, config: FeatureConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """Raw features ``[N, T, 6]`` and validity ``[N, T]`` of calibrated trajectories, offline.
+
+    The same dtype and feature step as :func:`estimator_step`; with ``TrainedEstimator.normalise``
+    on top this is exactly what the network sees online.
+    """
+    return features_offline(calibrated.to(DTYPE), rate, config)
+
+
+def calibrate(positions: torch.Tensor, samples: int | None) -> torch.Tensor:
+    """Calibrated ``[N, T, 3]``: fitted on each whole trajectory (None) or its first ``samples``."""
+    positions = positions.to(torch.float64)
+    return Calibration.fit(positions, samples).apply(positions)
+
+
+def stream_phases(estimator: TrainedEstimator, calibrated: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Phases and ``measured`` flags ``[N, T]`` of calibrated trajectories ``[N, T, 3]``, sample by sample."""
+    n, length, _ = calibrated.shape
+    state = StreamState.initial(estimator, n, calibrated.device)
+    phases = torch.empty(n, length, dtype=DTYPE, device=calibrated.device)
+    measured = torch.empty(n, length, dtype=torch.bool, device=calibrated.device)
+    for t in range(length):
+        phases[:, t], measured[:, t], state = estimator_step(estimator, state, calibrated[:, t])
+    return phases, measured
+
+
+def estimate_offline(
+    estimator: TrainedEstimator, positions: torch.Tensor, calibration_samples: int | None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The online estimate of whole trajectories ``[N, T, 3]`` (metres, at the model's rate).
+
+    With ``calibration_samples = l`` nothing is output before the buffer of the first l
+    samples is full, exactly as :class:`OnlinePhaseEstimator` streams it.
+    """
+    phases, measured = stream_phases(estimator, calibrate(positions, calibration_samples))
+    if calibration_samples:
+        phases[:, : calibration_samples - 1] = float("nan")
+        measured[:, : calibration_samples - 1] = False
+    return phases, measured
+
+
+def _resample(values: np.ndarray, rate_in: float, rate_out: float) -> np.ndarray:
+    """Linear resampling of ``values [T, ...]`` (NaN kept where a neighbour is NaN)."""
+    t_in = np.arange(len(values)) / rate_in
+    t_out = np.arange(int(np.floor(t_in[-1] * rate_out)) + 1) / rate_out
+    flat = values.reshape(len(values), -1)
+    out = np.stack([np.interp(t_out, t_in, column) for column in flat.T], -1)
+    return out.reshape((len(t_out),) + values.shape[1:])
+
+
+class OnlinePhaseEstimator:
+    """Phase of one or more oscillating markers, sample by sample, from past samples only.
+
+    >>> estimator = OnlinePhaseEstimator.from_checkpoint()   # the shipped estimator
+    >>> estimator.reset(2)
+    >>> phases = estimator.step(positions)                    # positions [2, 3], metres, 100 Hz
+
+    Calibration (centre + rotation of the movement axis onto +x) is fitted on a buffer of
+    the first ``calibration_samples`` samples; the output is NaN until it is full.
+    """
+
+    def __init__(self, estimator: TrainedEstimator, calibration_samples: int = 200):
+        if calibration_samples < 2:
+            raise PhaseRLError(f"calibration.samples must be >= 2, got {calibration_samples}")
+        self.estimator = estimator
+        self.calibration_samples = int(calibration_samples)
+        self.reset(1)
+
+    @classmethod
+    def from_checkpoint(cls, path=None, calibration_samples: int = 200, device="cpu") -> "OnlinePhaseEstimator":
+        """Load a checkpoint (None: the one shipped with phase_rl)."""
+        return cls(TrainedEstimator.load(path, device), calibration_samples)
+
+    @property
+    def rate(self) -> float:
+        """The sampling rate (Hz) the estimator was trained at; ``step`` expects it."""
+        return self.estimator.rate
+
+    @property
+    def warmup(self) -> int:
+        """Samples before the first phase: the calibration buffer (it also fills the window)."""
+        return max(self.calibration_samples, self.estimator.config.window + 1)
+
+    def reset(self, n: int) -> None:
+        """Forget everything; the next ``step`` takes ``n`` trajectories."""
+        self.n = int(n)
+        self._buffer: list[torch.Tensor] = []
+        self._calibration: Calibration | None = None
+        self._state = StreamState.initial(self.estimator, self.n)
+        self.measured = torch.zeros(self.n, dtype=torch.bool)
+
+    def step(self, positions) -> np.ndarray | torch.Tensor:
+        """Phases ``[n]`` for the next sample ``positions [n, 3]`` (metres; NaN = occluded)."""
+        as_numpy = not isinstance(positions, torch.Tensor)
+        sample = torch.as_tensor(np.asarray(positions) if as_numpy else positions, dtype=torch.float64)
+        if sample.shape != (self.n, 3):
+            raise PhaseRLError(f"step: positions must be [{self.n}, 3] (after reset({self.n})), got {list(sample.shape)}")
+        if self._calibration is None:
+            self._buffer.append(sample)
+            if len(self._buffer) < self.calibration_samples:
+                phase = torch.full((self.n,), float("nan"), dtype=DTYPE)
+                return phase.numpy() if as_numpy else phase
+            buffer = torch.stack(self._buffer, 1)
+            self._calibration = Calibration.fit(buffer)
+            for calibrated in self._calibration.apply(buffer).unbind(1):
+                phase, self.measured, self._state = estimator_step(self.estimator, self._state, calibrated)
+            self._buffer = []
+        else:
+            phase, self.measured, self._state = estimator_step(
+                self.estimator, self._state, self._calibration.apply(sample)
+            )
+        return phase.numpy() if as_numpy else phase
+
+    def estimate(self, trajectory: Trajectory | np.ndarray, rate: float | None = None) -> np.ndarray:
+        """Causal phases ``[T]`` of a whole trajectory (resampled to the model's rate and back).
+
+        Also sets ``self.measured [T]``: False during warm-up and while extrapolating a gap.
+        """
+        if isinstance(trajectory, Trajectory):
+            positions, rate = trajectory.positions, trajectory.rate
+        else:
+            positions, rate = np.asarray(trajectory, dtype=np.float64), rate or self.rate
+        if len(positions) < self.warmup:
+            raise PhaseRLError(
+                f"recording has {len(positions)} samples, shorter than the warm-up of {self.warmup} "
+                f"({self.warmup / self.rate:.2f} s)"
+            )
+        resample = abs(rate - self.rate) > 1e-6 * self.rate
+        model_positions = _resample(positions, rate, self.rate) if resample else positions
+        phases, measured = estimate_offline(
+            self.estimator, torch.from_numpy(model_positions).unsqueeze(0), self.calibration_samples
+        )
+        phases, measured = phases[0].double().numpy(), measured[0].numpy()
+        if resample:
+            # map back on the input's time axis: interpolate (cos, sin), not the wrapped angle
+            cos_sin = _resample(np.stack([np.cos(phases), np.sin(phases)], -1), self.rate, rate)
+            pad = len(positions) - len(cos_sin)
+            cos_sin = np.concatenate([cos_sin, np.repeat(cos_sin[-1:], pad, 0)]) if pad > 0 else cos_sin[: len(positions)]
+            phases = np.arctan2(cos_sin[:, 1], cos_sin[:, 0])
+            measured = _resample(measured.astype(float)[:, None], self.rate, rate)[:, 0] > 0.5
+            measured = np.concatenate([measured, np.repeat(measured[-1:], pad)]) if pad > 0 else measured[: len(positions)]
+        self.measured = measured
+        return phases

@@ -1,0 +1,132 @@
+"""The phase estimator network and its checkpoints.
+
+The paper's network: an LSTM over a window of ``w`` feature vectors (position + velocity),
+dropout, and a linear layer with two outputs read as (sin theta, cos theta). In streaming
+mode the same LSTM carries its state from sample to sample instead of re-reading a window.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict
+from pathlib import Path
+
+import torch
+from omegaconf import OmegaConf
+from tensordict.nn import TensorDictModule
+from torch import nn
+
+from phase_rl.errors import CheckpointError
+from phase_rl.modules.config import EstimatorConfig
+from phase_rl.signal.features import FEATURE_DIM, FeatureConfig, Normaliser
+
+CHECKPOINT_KIND = "phase_rl.estimator"
+CHECKPOINT_VERSION = 1
+SHIPPED_CHECKPOINT = Path(__file__).resolve().parent.parent / "checkpoints" / "estimator.pt"
+
+
+class PhaseLSTM(nn.Module):
+    """LSTM -> dropout -> Linear(2): features ``[N, L, 6]`` -> (sin, cos) ``[N, L, 2]``."""
+
+    def __init__(self, hidden_size: int = 128, num_layers: int = 1, dropout: float = 0.2):
+        super().__init__()
+        self.lstm = nn.LSTM(
+            FEATURE_DIM, hidden_size, num_layers, batch_first=True, dropout=dropout if num_layers > 1 else 0.0
+        )
+        self.dropout = nn.Dropout(dropout)
+        self.head = nn.Linear(hidden_size, 2)
+
+    def forward(self, features: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor] | None = None):
+        """All outputs ``[N, L, 2]`` of a sequence, and the final LSTM state."""
+        output, state = self.lstm(features, state)
+        return self.head(self.dropout(output)), state
+
+    def window_output(self, windows: torch.Tensor) -> torch.Tensor:
+        """(sin, cos) ``[N, 2]`` at the last sample of each window ``[N, w, 6]``."""
+        output, _ = self.lstm(windows)
+        return self.head(self.dropout(output[:, -1]))
+
+
+def sincos_to_phase(sincos: torch.Tensor) -> torch.Tensor:
+    """theta = atan2(sin, cos) from the network's two outputs ``[..., 2]``."""
+    return torch.atan2(sincos[..., 0], sincos[..., 1])
+
+
+def as_tensordict_module(network: PhaseLSTM) -> TensorDictModule:
+    """The window estimator as a TensorDictModule: ``features_window`` -> ``phase_sincos``."""
+
+    class _WindowHead(nn.Module):
+        def __init__(self, net: PhaseLSTM):
+            super().__init__()
+            self.net = net
+
+        def forward(self, windows: torch.Tensor) -> torch.Tensor:
+            return self.net.window_output(windows)
+
+    return TensorDictModule(_WindowHead(network), in_keys=["features_window"], out_keys=["phase_sincos"])
+
+
+class TrainedEstimator(nn.Module):
+    """A trained network with everything needed to use it: config, normaliser, rate."""
+
+    def __init__(self, config: EstimatorConfig, normaliser: Normaliser, rate: float):
+        super().__init__()
+        self.config = config
+        self.normaliser = normaliser
+        self.rate = float(rate)
+        self.network = PhaseLSTM(config.hidden_size, config.num_layers, config.dropout)
+
+    def normalise(self, features: torch.Tensor) -> torch.Tensor:
+        """Network input from raw features (invalid entries are zeroed, then min-max scaled)."""
+        return self.normaliser(torch.nan_to_num(features))
+
+    def save(self, path: Path, **info) -> None:
+        """Write the checkpoint atomically (temporary file, then rename)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        payload = {
+            "kind": CHECKPOINT_KIND,
+            "version": CHECKPOINT_VERSION,
+            "config": asdict(self.config),
+            "normaliser": self.normaliser.state_dict(),
+            "rate": self.rate,
+            "state_dict": self.network.state_dict(),
+            "info": info,
+        }
+        tmp = path.with_name(f".{path.name}.tmp")
+        torch.save(payload, tmp)
+        tmp.replace(path)
+
+    @classmethod
+    def load(cls, path: str | Path | None = None, device: str | torch.device = "cpu") -> "TrainedEstimator":
+        """Load a checkpoint (None: the one shipped in the package), in eval mode."""
+        path = Path(path) if path is not None else SHIPPED_CHECKPOINT
+        if not path.is_file():
+            raise CheckpointError(f"{path}: estimator checkpoint not found")
+        try:
+            payload = torch.load(path, map_location=device, weights_only=False)
+        except Exception as error:  # a truncated or foreign file
+            raise CheckpointError(f"{path}: not a readable checkpoint ({type(error).__name__})") from None
+        if not isinstance(payload, dict) or payload.get("kind") != CHECKPOINT_KIND:
+            raise CheckpointError(f"{path}: not a phase_rl estimator checkpoint")
+        if payload.get("version") != CHECKPOINT_VERSION:
+            raise CheckpointError(
+                f"{path}: estimator checkpoint version {payload.get('version')}, this phase_rl reads {CHECKPOINT_VERSION}"
+            )
+        raw = dict(payload["config"])
+        raw["features"] = FeatureConfig(**raw["features"])
+        config = EstimatorConfig(**raw)
+        estimator = cls(config, Normaliser.from_state_dict(payload["normaliser"]), payload["rate"])
+        try:
+            estimator.network.load_state_dict(payload["state_dict"])
+        except RuntimeError as error:
+            first = str(error).strip().splitlines()[-1].strip()
+            raise CheckpointError(f"{path}: weights do not fit the network of its config: {first}") from None
+        estimator.info = payload.get("info", {})
+        return estimator.to(device).eval()
+
+
+def estimator_config_from(cfg_model) -> EstimatorConfig:
+    """The dataclass from a (possibly OmegaConf) ``model`` config."""
+    if isinstance(cfg_model, EstimatorConfig):
+        return cfg_model
+    return OmegaConf.to_object(cfg_model) if OmegaConf.is_config(cfg_model) else EstimatorConfig(**cfg_model)

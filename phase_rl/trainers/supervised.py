@@ -1,0 +1,177 @@
+"""Supervised training of the LSTM phase estimator (stage ``estimator``).
+
+MSE between the network's (sin, cos) and those of the offline PCA + Hilbert label, Adam,
+the best epoch on the validation loss kept. Features come from the one feature step
+(:func:`phase_rl.estimator.trajectory_features`) and are normalised by the checkpoint's
+own normaliser, fitted on train + val only.
+"""
+
+from __future__ import annotations
+
+import logging
+import random
+import shutil
+import time
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig
+from torchrl.record.loggers import get_logger
+from tqdm import tqdm
+
+from phase_rl.data.dataset import load_dataset, split_dataset
+from phase_rl.data.windows import LabelledBatch, gather_windows, window_indices
+from phase_rl.estimator import calibrate, trajectory_features
+from phase_rl.modules.estimator import TrainedEstimator, estimator_config_from
+from phase_rl.run import Run
+from phase_rl.signal.features import Normaliser
+
+log = logging.getLogger("phase_rl")
+
+VALIDATION_WINDOWS = 20_000
+SEQUENCE_LENGTH = 100  # streaming mode trains on sequences of this many samples
+
+
+def calibrated_copies(batch: LabelledBatch, mode: str, buffer_samples: list[int], seed: int) -> list[torch.Tensor]:
+    """Calibrated positions for training: whole-trajectory calibration, plus, in ``mixed``
+    mode, a copy calibrated from a buffer of the first l samples (l drawn per trajectory)."""
+    copies = [calibrate(batch.positions, None)]
+    if mode == "mixed":
+        rng = random.Random(seed)
+        rows = [
+            calibrate(batch.positions[i : i + 1], rng.choice(buffer_samples)) for i in range(batch.positions.shape[0])
+        ]
+        copies.append(torch.cat(rows))
+    elif mode != "trajectory":
+        raise ValueError(f"trainer.supervised.calibration must be 'trajectory' or 'mixed', got {mode!r}")
+    return copies
+
+
+class WindowSet:
+    """Every trainable window of a set: features ``[N, T, 6]`` and (trajectory, sample) indices."""
+
+    def __init__(self, features: torch.Tensor, valid: torch.Tensor, labels: torch.Tensor, length: int):
+        self.features, self.labels, self.length = features, labels, length
+        self.index = window_indices(valid, labels, length)
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def batch(self, rows: torch.Tensor, estimator: TrainedEstimator) -> tuple[torch.Tensor, torch.Tensor]:
+        index = self.index[rows]
+        windows = estimator.normalise(gather_windows(self.features, index, self.length))
+        if estimator.config.streaming:
+            labels = self.labels[index[:, :1], index[:, 1:] + torch.arange(-self.length + 1, 1)]
+        else:
+            labels = self.labels[index[:, 0], index[:, 1]]
+        target = torch.stack([torch.sin(labels), torch.cos(labels)], -1).float()
+        return windows, target
+
+
+def window_loss(estimator: TrainedEstimator, windows: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """MSE on (sin, cos); in streaming mode over a sequence, after ``w`` samples of warm-up."""
+    if estimator.config.streaming:
+        output, _ = estimator.network(windows)
+        warmup = estimator.config.window
+        return torch.nn.functional.mse_loss(output[:, warmup:], target[:, warmup:])
+    return torch.nn.functional.mse_loss(estimator.network.window_output(windows), target)
+
+
+def build_window_sets(cfg: DictConfig) -> tuple[dict[str, WindowSet], Normaliser, float]:
+    """Label, calibrate and featurise train and val; fit the normaliser on them only."""
+    model_cfg = estimator_config_from(cfg.model)
+    splits = split_dataset(load_dataset(cfg.data), cfg.data.split)
+    raw: dict[str, tuple] = {}
+    for name in ("train", "val"):
+        batch = LabelledBatch.from_trajectories(splits[name])
+        copies = calibrated_copies(
+            batch, cfg.trainer.supervised.calibration, list(cfg.trainer.supervised.buffer_samples), cfg.seed
+        )
+        pairs = [trajectory_features(c, batch.rate, model_cfg.features) for c in copies]
+        features = torch.cat([f for f, _ in pairs])
+        valid = torch.cat([v for _, v in pairs])
+        raw[name] = (features, valid, batch.labels.repeat(len(copies), 1), batch.rate)
+    normaliser = Normaliser.fit(torch.cat([raw["train"][0].flatten(0, 1), raw["val"][0].flatten(0, 1)]))
+    length = SEQUENCE_LENGTH if model_cfg.streaming else model_cfg.window
+    sets = {name: WindowSet(f, v, labels, length) for name, (f, v, labels, _) in raw.items()}
+    return sets, normaliser, raw["train"][3]
+
+
+def train_estimator(cfg: DictConfig, run: Run) -> None:
+    """Stage ``estimator``: train, keep the best epoch, save ``checkpoints/estimator.pt``."""
+    train_cfg = cfg.trainer.supervised
+    torch.manual_seed(cfg.seed)
+    start = time.perf_counter()
+    sets, normaliser, rate = build_window_sets(cfg)
+    log.info("windows: %d train, %d val (%.1f s to prepare)", len(sets["train"]), len(sets["val"]), time.perf_counter() - start)
+
+    estimator = TrainedEstimator(estimator_config_from(cfg.model), normaliser, rate)
+    optimiser = torch.optim.Adam(estimator.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
+    logger = get_logger(train_cfg.logger, logger_name=str(run.path("logs")), experiment_name="estimator")
+    generator = torch.Generator().manual_seed(cfg.seed)
+    val_rows = torch.randperm(len(sets["val"]), generator=generator)[:VALIDATION_WINDOWS]
+    per_epoch = min(train_cfg.windows_per_epoch or len(sets["train"]), len(sets["train"]))
+    steps_per_epoch = max(1, per_epoch // train_cfg.batch_size)
+
+    checkpoint = run.path("checkpoints", "estimator.pt")
+    best, history, step = float("inf"), [], 0
+    for epoch in range(train_cfg.epochs):
+        estimator.train()
+        order = torch.randperm(len(sets["train"]), generator=generator)[: steps_per_epoch * train_cfg.batch_size]
+        bar = tqdm(order.view(steps_per_epoch, -1), desc=f"epoch {epoch + 1}/{train_cfg.epochs}", disable=not cfg.progress)
+        running = 0.0
+        for rows in bar:
+            loss = window_loss(estimator, *sets["train"].batch(rows, estimator))
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+            step += 1
+            running += loss.item()
+            if step % train_cfg.log_every == 0:
+                logger.log_scalar("train/loss", loss.item(), step=step)
+                bar.set_postfix(loss=f"{loss.item():.4f}")
+        estimator.eval()
+        with torch.no_grad():
+            val_loss = sum(
+                window_loss(estimator, *sets["val"].batch(rows, estimator)).item() * len(rows)
+                for rows in val_rows.split(4096)
+            ) / len(val_rows)
+        train_loss = running / steps_per_epoch
+        logger.log_scalar("val/loss", val_loss, step=step)
+        history.append({"epoch": epoch + 1, "train_loss": train_loss, "val_loss": val_loss})
+        log.info("epoch %d: train loss %.5f, val loss %.5f", epoch + 1, train_loss, val_loss)
+        if val_loss < best:
+            best = val_loss
+            estimator.save(checkpoint, epoch=epoch + 1, val_loss=val_loss, experiment=cfg.name, seed=cfg.seed)
+
+    if train_cfg.checkpoint:
+        Path(train_cfg.checkpoint).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(checkpoint, train_cfg.checkpoint)
+    plot_learning_curve(history, run.path("figures", "learning_curve.png"))
+    run.artifacts["estimator_checkpoint"] = str(checkpoint)
+    run.record({
+        "estimator_training": {
+            "history": history,
+            "best_val_loss": best,
+            "train_windows": len(sets["train"]),
+            "seconds": time.perf_counter() - start,
+            "checkpoint": str(checkpoint),
+        }
+    })
+
+
+def plot_learning_curve(history: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    epochs = [h["epoch"] for h in history]
+    ax.plot(epochs, [h["train_loss"] for h in history], "o-", label="train")
+    ax.plot(epochs, [h["val_loss"] for h in history], "s-", label="validation")
+    ax.set(xlabel="epoch", ylabel="MSE on (sin, cos)", yscale="log", title="Estimator training")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -1,0 +1,97 @@
+"""The streaming estimator: one code path for training windows, evaluation and `.step`."""
+
+import numpy as np
+import pytest
+import torch
+
+from phase_rl.data.windows import gather_windows, window_indices
+from phase_rl.errors import CheckpointError, PhaseRLError
+from phase_rl.estimator import OnlinePhaseEstimator, calibrate, estimate_offline, stream_phases, trajectory_features
+from phase_rl.modules.config import EstimatorConfig
+from phase_rl.modules.estimator import TrainedEstimator, sincos_to_phase
+from phase_rl.signal.features import FeatureConfig, Normaliser
+
+
+def untrained(streaming=False, scale="running", window=10, seed=0):
+    torch.manual_seed(seed)
+    config = EstimatorConfig(window=window, hidden_size=16, streaming=streaming, features=FeatureConfig(scale=scale))
+    normaliser = Normaliser(low=-torch.full((6,), 2.0), high=torch.full((6,), 2.0))
+    return TrainedEstimator(config, normaliser, rate=100.0).eval()
+
+
+@pytest.mark.parametrize("streaming", [False, True])
+@pytest.mark.parametrize("samples", [20, 200])
+def test_step_by_step_equals_offline_evaluation(make_oscillation, streaming, samples):
+    estimator = untrained(streaming=streaming)
+    positions = np.stack([make_oscillation(seed=s, frequency=0.3 + 0.3 * s) for s in range(3)])
+    positions[1, 400:430] = np.nan  # an occlusion
+    offline, measured = estimate_offline(estimator, torch.from_numpy(positions), samples)
+
+    online = OnlinePhaseEstimator(estimator, calibration_samples=samples)
+    online.reset(3)
+    stepped = np.stack([online.step(positions[:, t]) for t in range(positions.shape[1])], 1)
+
+    assert np.isnan(stepped[:, : samples - 1]).all()
+    np.testing.assert_allclose(stepped, offline.numpy(), atol=1e-6, equal_nan=True)
+    assert np.isfinite(stepped[:, samples:]).all()  # nothing is NaN after warm-up, gap included
+    assert not measured[1, 400:430].any() and measured[1, 460:].all()
+
+
+def test_training_windows_are_what_the_stream_sees(make_oscillation):
+    """The windows the trainer gathers give the phases the streaming step outputs."""
+    estimator = untrained()
+    positions = torch.from_numpy(np.stack([make_oscillation(seed=s) for s in range(2)]))
+    calibrated = calibrate(positions, None)
+    raw, valid = trajectory_features(calibrated, estimator.rate, estimator.config.features)
+    index = window_indices(valid, torch.zeros(valid.shape), estimator.config.window)
+    with torch.no_grad():
+        windows = estimator.normalise(gather_windows(raw, index, estimator.config.window))
+        from_windows = sincos_to_phase(estimator.network.window_output(windows))
+    streamed, measured = stream_phases(estimator, calibrated)
+    assert measured[index[:, 0], index[:, 1]].all()
+    torch.testing.assert_close(from_windows, streamed[index[:, 0], index[:, 1]], atol=1e-6, rtol=0)
+
+
+def test_estimate_resamples_other_rates(make_oscillation):
+    online = OnlinePhaseEstimator(untrained(), calibration_samples=100)
+    at_100 = make_oscillation(seconds=10, rate=100.0)
+    at_200 = make_oscillation(seconds=10, rate=200.0)
+    phases = online.estimate(at_200, rate=200.0)
+    assert phases.shape == (len(at_200),)
+    assert np.isnan(phases[:150]).all() and np.isfinite(phases[250:]).all()
+    assert len(online.estimate(at_100, rate=100.0)) == len(at_100)
+
+
+def test_recording_shorter_than_warmup(make_oscillation):
+    online = OnlinePhaseEstimator(untrained(), calibration_samples=200)
+    with pytest.raises(PhaseRLError, match="shorter than the warm-up"):
+        online.estimate(make_oscillation(seconds=1.5), rate=100.0)
+
+
+def test_step_checks_shape():
+    online = OnlinePhaseEstimator(untrained(), calibration_samples=20)
+    online.reset(2)
+    with pytest.raises(PhaseRLError, match=r"\[2, 3\]"):
+        online.step(np.zeros((3, 3)))
+
+
+def test_checkpoint_round_trip_and_errors(tmp_path, make_oscillation):
+    estimator = untrained()
+    path = tmp_path / "estimator.pt"
+    estimator.save(path, note="test")
+    loaded = TrainedEstimator.load(path)
+    positions = torch.from_numpy(make_oscillation(seconds=4)[None])
+    torch.testing.assert_close(estimate_offline(loaded, positions, 50)[0], estimate_offline(estimator, positions, 50)[0], equal_nan=True)
+
+    with pytest.raises(CheckpointError, match="not found"):
+        TrainedEstimator.load(tmp_path / "missing.pt")
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="junk.pt"):
+        TrainedEstimator.load(tmp_path / "junk.pt")
+    payload = torch.load(path, weights_only=False)
+    torch.save({**payload, "version": 99}, tmp_path / "v99.pt")
+    with pytest.raises(CheckpointError, match="version 99"):
+        TrainedEstimator.load(tmp_path / "v99.pt")
+    torch.save({**payload, "config": {**payload["config"], "hidden_size": 32}}, tmp_path / "shape.pt")
+    with pytest.raises(CheckpointError, match="do not fit"):
+        TrainedEstimator.load(tmp_path / "shape.pt")
