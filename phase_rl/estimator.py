@@ -145,14 +145,14 @@ def estimate_offline(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The online estimate of whole trajectories ``[N, T, 3]`` (metres, at the model's rate).
 
-    With ``calibration_samples = l`` nothing is output before the buffer of the first l
-    samples is full, exactly as :class:`OnlinePhaseEstimator` streams it.
+    With ``calibration_samples = l`` the estimator sees nothing before the buffer of the
+    first l samples is full (its samples 0..l-2 are withheld, as :class:`OnlinePhaseEstimator`
+    and the env's ``CalibrationBuffer`` withhold them); None calibrates on everything.
     """
-    phases, measured = stream_phases(estimator, calibrate(positions, calibration_samples))
+    calibrated = calibrate(positions, calibration_samples)
     if calibration_samples:
-        phases[:, : calibration_samples - 1] = float("nan")
-        measured[:, : calibration_samples - 1] = False
-    return phases, measured
+        calibrated[:, : calibration_samples - 1] = float("nan")
+    return stream_phases(estimator, calibrated)
 
 
 def _resample(values: np.ndarray, rate_in: float, rate_out: float) -> np.ndarray:
@@ -172,7 +172,8 @@ class OnlinePhaseEstimator:
     >>> phases = estimator.step(positions)                    # positions [2, 3], metres, 100 Hz
 
     Calibration (centre + rotation of the movement axis onto +x) is fitted on a buffer of
-    the first ``calibration_samples`` samples; the output is NaN until it is full.
+    the first ``calibration_samples`` samples; the output is NaN until it is full and the
+    network's window has filled after it (``warmup`` samples in all).
     """
 
     def __init__(self, estimator: TrainedEstimator, calibration_samples: int = 200):
@@ -194,8 +195,8 @@ class OnlinePhaseEstimator:
 
     @property
     def warmup(self) -> int:
-        """Samples before the first phase: the calibration buffer (it also fills the window)."""
-        return max(self.calibration_samples, self.estimator.config.window + 1)
+        """Samples before the first phase: the calibration buffer, then a full window."""
+        return self.calibration_samples + self.estimator.config.window
 
     def reset(self, n: int) -> None:
         """Forget everything; the next ``step`` takes ``n`` trajectories."""
@@ -216,15 +217,9 @@ class OnlinePhaseEstimator:
             if len(self._buffer) < self.calibration_samples:
                 phase = torch.full((self.n,), float("nan"), dtype=DTYPE)
                 return phase.numpy() if as_numpy else phase
-            buffer = torch.stack(self._buffer, 1)
-            self._calibration = Calibration.fit(buffer)
-            for calibrated in self._calibration.apply(buffer).unbind(1):
-                phase, self.measured, self._state = estimator_step(self.estimator, self._state, calibrated)
+            self._calibration = Calibration.fit(torch.stack(self._buffer, 1))
             self._buffer = []
-        else:
-            phase, self.measured, self._state = estimator_step(
-                self.estimator, self._state, self._calibration.apply(sample)
-            )
+        phase, self.measured, self._state = estimator_step(self.estimator, self._state, self._calibration.apply(sample))
         return phase.numpy() if as_numpy else phase
 
     def estimate(self, trajectory: Trajectory | np.ndarray, rate: float | None = None) -> np.ndarray:

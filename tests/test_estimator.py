@@ -31,9 +31,9 @@ def test_step_by_step_equals_offline_evaluation(make_oscillation, streaming, sam
     online.reset(3)
     stepped = np.stack([online.step(positions[:, t]) for t in range(positions.shape[1])], 1)
 
-    assert np.isnan(stepped[:, : samples - 1]).all()
+    assert np.isnan(stepped[:, : samples + 9]).all()
     np.testing.assert_allclose(stepped, offline.numpy(), atol=1e-6, equal_nan=True)
-    assert np.isfinite(stepped[:, samples:]).all()  # nothing is NaN after warm-up, gap included
+    assert np.isfinite(stepped[:, samples + 10 :]).all()  # nothing is NaN after warm-up, gap included
     assert not measured[1, 400:430].any() and measured[1, 460:].all()
 
 
@@ -58,7 +58,7 @@ def test_estimate_resamples_other_rates(make_oscillation):
     at_200 = make_oscillation(seconds=10, rate=200.0)
     phases = online.estimate(at_200, rate=200.0)
     assert phases.shape == (len(at_200),)
-    assert np.isnan(phases[:150]).all() and np.isfinite(phases[250:]).all()
+    assert np.isnan(phases[:200]).all() and np.isfinite(phases[240:]).all()
     assert len(online.estimate(at_100, rate=100.0)) == len(at_100)
 
 

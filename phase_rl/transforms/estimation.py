@@ -1,0 +1,162 @@
+"""The phase-estimation chain as TorchRL transforms: what the paper's block diagram draws.
+
+    phase [B, M] -> MotionSynthesis -> position [B, M, 3]
+                 -> CalibrationBuffer -> position_cal [B, M, 3]
+                 -> PhaseEstimator -> phase_est [B, M]
+
+Each one wraps the project's single implementation of its computation
+(``phase_rl.signal.motion``, ``phase_rl.signal.calibration``, ``phase_rl.estimator``),
+keeps its per-oscillator state in the transform, and resets only the envs named by the
+``_reset`` mask.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import Binary, Composite, Unbounded
+from torchrl.envs.transforms import Transform
+
+from phase_rl.estimator import StreamState, estimator_step
+from phase_rl.modules.estimator import TrainedEstimator
+from phase_rl.signal.calibration import Calibration
+from phase_rl.signal.motion import motion_from_phase
+
+
+def reset_mask(tensordict: TensorDictBase | None, batch_shape: torch.Size, device) -> torch.Tensor:
+    """``[B]`` bool: the envs being reset (all of them when no ``_reset`` mask is given)."""
+    mask = None if tensordict is None else tensordict.get("_reset", None)
+    if mask is None:
+        return torch.ones(batch_shape, dtype=torch.bool, device=device)
+    return mask.reshape(batch_shape)
+
+
+class _PerSampleTransform(Transform):
+    """A transform applied to every sample, on reset and on step alike."""
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        self.reset_state(reset_mask(tensordict, tensordict_reset.batch_size, tensordict_reset.device), tensordict_reset)
+        return self._call(tensordict_reset)
+
+    def reset_state(self, mask: torch.Tensor, tensordict: TensorDictBase) -> None:
+        """Forget what the envs in ``mask [B]`` remember."""
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self._call(tensordict)
+
+    @staticmethod
+    def _add_spec(observation_spec: Composite, key: str, shape, dtype=torch.float32) -> None:
+        spec = Binary if dtype is torch.bool else Unbounded
+        observation_spec[key] = spec(shape=shape, dtype=dtype, device=observation_spec.device)
+
+
+class MotionSynthesis(_PerSampleTransform):
+    """``position [B, M, 3]`` (metres) from ``phase [B, M]`` with the paper's synthesis equation."""
+
+    def __init__(self, alpha: torch.Tensor, beta: torch.Tensor, noise_m: float, seed: int = 0,
+                 in_key: str = "phase", out_key: str = "position"):
+        super().__init__(in_keys=[in_key], out_keys=[out_key])
+        self.register_buffer("alpha", torch.as_tensor(alpha, dtype=torch.float32))
+        self.register_buffer("beta", torch.as_tensor(beta, dtype=torch.float32))
+        self.noise_m = float(noise_m)
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def _call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        phase = tensordict.get(self.in_keys[0])
+        tensordict.set(self.out_keys[0], motion_from_phase(phase.float(), self.alpha, self.beta, self.noise_m, self.generator))
+        return tensordict
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        self._add_spec(observation_spec, self.out_keys[0], (*observation_spec[self.in_keys[0]].shape, 3))
+        return observation_spec
+
+
+class CalibrationBuffer(_PerSampleTransform):
+    """Collects the first ``samples`` positions of each oscillator, fits centre + rotation on
+    them (``Calibration.fit``, as offline) and applies it to every later sample.
+
+    ``position_cal`` is NaN while the buffer fills; ``calibrated [B, M]`` flags the rest.
+    """
+
+    def __init__(self, samples: int = 3, in_key: str = "position", out_key: str = "position_cal",
+                 flag_key: str = "calibrated"):
+        if samples < 2:
+            raise ValueError(f"transforms.calibration_samples must be >= 2, got {samples}")
+        super().__init__(in_keys=[in_key], out_keys=[out_key, flag_key])
+        self.samples = int(samples)
+        self.buffer = self.count = self.calibration = None
+
+    def reset_state(self, mask: torch.Tensor, tensordict: TensorDictBase) -> None:
+        shape = tensordict.get(self.in_keys[0]).shape
+        if self.buffer is None or self.buffer.shape[:-2] != shape[:-1]:
+            self.buffer = torch.full((*shape[:-1], self.samples, 3), float("nan"), dtype=torch.float64)
+            self.count = torch.zeros(shape[:-1], dtype=torch.long)
+            eye = torch.eye(3, dtype=torch.float64).expand(*shape[:-1], 3, 3)
+            self.calibration = Calibration(torch.zeros(*shape[:-1], 3, dtype=torch.float64), eye.clone(),
+                                           torch.zeros(shape[:-1], dtype=torch.float64))
+        self.count[mask] = 0
+        self.buffer[mask] = float("nan")
+
+    def _call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.buffer is None:
+            self.reset_state(reset_mask(None, tensordict.batch_size, tensordict.device), tensordict)
+        position = tensordict.get(self.in_keys[0]).double()
+        filling = self.count < self.samples
+        rows = filling.nonzero(as_tuple=True)
+        self.buffer[rows + (self.count[filling],)] = position[filling]
+        self.count = self.count + filling.long()
+        just_full = filling & (self.count == self.samples)
+        if just_full.any():
+            fitted = Calibration.fit(self.buffer[just_full])
+            self.calibration.centre[just_full] = fitted.centre
+            self.calibration.rotation[just_full] = fitted.rotation
+            self.calibration.variance_share[just_full] = fitted.variance_share
+        ready = self.count >= self.samples
+        calibrated = self.calibration.apply(position)
+        calibrated = torch.where(ready.unsqueeze(-1), calibrated, torch.full_like(calibrated, float("nan")))
+        tensordict.set(self.out_keys[0], calibrated.float())
+        tensordict.set(self.out_keys[1], ready)
+        return tensordict
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        shape = observation_spec[self.in_keys[0]].shape
+        self._add_spec(observation_spec, self.out_keys[0], shape)
+        self._add_spec(observation_spec, self.out_keys[1], shape[:-1], torch.bool)
+        return observation_spec
+
+
+class PhaseEstimator(_PerSampleTransform):
+    """Runs the trained estimator on every sample of every oscillator (no gradients).
+
+    Writes ``phase_est [B, M]`` and ``phase_est_valid [B, M]``. Before an oscillator's
+    first estimate (calibration buffer + one window: ``l + w`` samples) ``phase_est`` is 0
+    and ``phase_est_valid`` is False; through a gap it is extrapolated (see estimator.py).
+    """
+
+    def __init__(self, estimator: TrainedEstimator, in_key: str = "position_cal", out_key: str = "phase_est"):
+        super().__init__(in_keys=[in_key], out_keys=[out_key, f"{out_key}_valid"])
+        self.estimator = estimator.eval()
+        self.state: StreamState | None = None
+
+    def reset_state(self, mask: torch.Tensor, tensordict: TensorDictBase) -> None:
+        shape = tensordict.get(self.in_keys[0]).shape[:-1]
+        if self.state is None or self.state.run.numel() != shape.numel():
+            self.state = StreamState.initial(self.estimator, shape.numel())
+        rows = mask.unsqueeze(-1).expand(shape).reshape(-1)
+        self.state.reset_where(rows, self.estimator)
+
+    def _call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        calibrated = tensordict.get(self.in_keys[0])
+        if self.state is None:
+            self.reset_state(reset_mask(None, tensordict.batch_size, tensordict.device), tensordict)
+        phase, _, self.state = estimator_step(self.estimator, self.state, calibrated.reshape(-1, 3))
+        phase = phase.reshape(calibrated.shape[:-1])
+        tensordict.set(self.out_keys[0], torch.nan_to_num(phase, nan=0.0))
+        tensordict.set(self.out_keys[1], torch.isfinite(phase))
+        return tensordict
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        shape = observation_spec[self.in_keys[0]].shape[:-1]
+        self._add_spec(observation_spec, self.out_keys[0], shape)
+        self._add_spec(observation_spec, self.out_keys[1], shape, torch.bool)
+        return observation_spec
