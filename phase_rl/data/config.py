@@ -33,6 +33,7 @@ class SyntheticConfig:
     centre_drift_m: list[float] = field(default_factory=lambda: [0.01, 0.03])
     offset_m: list[float] = field(default_factory=lambda: [0.5, 2.0])
     coupling: float = 1.5
+    tempo_consensus: float = 0.9  # coupled trials: weight of the group tempo in each participant's frequency
     gap_trial_fraction: float = 0.3
     gap_s: list[float] = field(default_factory=lambda: [0.05, 0.5])
 
