@@ -60,16 +60,19 @@ class StreamState:
 
     def reset_where(self, mask: torch.Tensor, estimator: TrainedEstimator) -> None:
         """Reset, in place, the trajectories where ``mask [N]`` is True."""
-        fresh = StreamState.initial(estimator, mask.numel(), mask.device)
-        self.features.reset_where(mask, estimator.config.features)
+        self.update_where(mask, StreamState.initial(estimator, mask.numel(), mask.device))
+
+    def update_where(self, mask: torch.Tensor, other: "StreamState") -> None:
+        """Take, in place, ``other``'s state for the trajectories where ``mask [N]`` is True."""
         for f in fields(self):
             if f.name == "features":
                 continue
-            old, new = getattr(self, f.name), getattr(fresh, f.name)
+            old, new = getattr(self, f.name), getattr(other, f.name)
             if f.name in ("hidden", "cell"):
                 setattr(self, f.name, torch.where(mask.view(1, -1, 1), new, old))
             else:
                 setattr(self, f.name, torch.where(mask.view((-1,) + (1,) * (old.dim() - 1)), new, old))
+        self.features.update_where(mask, other.features)
 
 
 @torch.no_grad()
@@ -114,25 +117,33 @@ def estimator_step(
     return phase, ready, new_state
 
 
-def trajectory_features(calibrated: torch.Tensor, rate: float, config: FeatureConfig) -> tuple[torch.Tensor, torch.Tensor]:
+def trajectory_features(
+    calibrated: torch.Tensor, rate: float, config: FeatureConfig, frame: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Raw features ``[N, T, 6]`` and validity ``[N, T]`` of calibrated trajectories, offline.
 
     The same dtype and feature step as :func:`estimator_step`; with ``TrainedEstimator.normalise``
-    on top this is exactly what the network sees online.
+    on top this is exactly what the network sees online. ``frame`` is the calibration's rotation.
     """
-    return features_offline(calibrated.to(DTYPE), rate, config)
+    return features_offline(calibrated.to(DTYPE), rate, config, frame)
 
 
-def calibrate(positions: torch.Tensor, samples: int | None) -> torch.Tensor:
-    """Calibrated ``[N, T, 3]``: fitted on each whole trajectory (None) or its first ``samples``."""
+def calibrate(positions: torch.Tensor, samples: int | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Calibrated ``[N, T, 3]`` and the rotations ``[N, 3, 3]``: fitted on each whole
+    trajectory (None) or on its first ``samples``."""
     positions = positions.to(torch.float64)
-    return Calibration.fit(positions, samples).apply(positions)
+    calibration = Calibration.fit(positions, samples)
+    return calibration.apply(positions), calibration.rotation
 
 
-def stream_phases(estimator: TrainedEstimator, calibrated: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def stream_phases(
+    estimator: TrainedEstimator, calibrated: torch.Tensor, frame: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Phases and ``measured`` flags ``[N, T]`` of calibrated trajectories ``[N, T, 3]``, sample by sample."""
     n, length, _ = calibrated.shape
     state = StreamState.initial(estimator, n, calibrated.device)
+    if frame is not None:
+        state.features.frame = frame.to(DTYPE).clone()
     phases = torch.empty(n, length, dtype=DTYPE, device=calibrated.device)
     measured = torch.empty(n, length, dtype=torch.bool, device=calibrated.device)
     for t in range(length):
@@ -149,10 +160,10 @@ def estimate_offline(
     first l samples is full (its samples 0..l-2 are withheld, as :class:`OnlinePhaseEstimator`
     and the env's ``CalibrationBuffer`` withhold them); None calibrates on everything.
     """
-    calibrated = calibrate(positions, calibration_samples)
+    calibrated, frame = calibrate(positions, calibration_samples)
     if calibration_samples:
         calibrated[:, : calibration_samples - 1] = float("nan")
-    return stream_phases(estimator, calibrated)
+    return stream_phases(estimator, calibrated, frame)
 
 
 def _resample(values: np.ndarray, rate_in: float, rate_out: float) -> np.ndarray:
@@ -218,6 +229,7 @@ class OnlinePhaseEstimator:
                 phase = torch.full((self.n,), float("nan"), dtype=DTYPE)
                 return phase.numpy() if as_numpy else phase
             self._calibration = Calibration.fit(torch.stack(self._buffer, 1))
+            self._state.features.frame = self._calibration.rotation.to(DTYPE)
             self._buffer = []
         phase, self.measured, self._state = estimator_step(self.estimator, self._state, self._calibration.apply(sample))
         return phase.numpy() if as_numpy else phase

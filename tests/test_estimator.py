@@ -12,7 +12,7 @@ from phase_rl.modules.estimator import TrainedEstimator, sincos_to_phase
 from phase_rl.signal.features import FeatureConfig, Normaliser
 
 
-def untrained(streaming=False, scale="running", window=10, seed=0):
+def untrained(streaming=False, scale="adaptive", window=10, seed=0):
     torch.manual_seed(seed)
     config = EstimatorConfig(window=window, hidden_size=16, streaming=streaming, features=FeatureConfig(scale=scale))
     normaliser = Normaliser(low=-torch.full((6,), 2.0), high=torch.full((6,), 2.0))
@@ -41,13 +41,13 @@ def test_training_windows_are_what_the_stream_sees(make_oscillation):
     """The windows the trainer gathers give the phases the streaming step outputs."""
     estimator = untrained()
     positions = torch.from_numpy(np.stack([make_oscillation(seed=s) for s in range(2)]))
-    calibrated = calibrate(positions, None)
-    raw, valid = trajectory_features(calibrated, estimator.rate, estimator.config.features)
+    calibrated, frame = calibrate(positions, None)
+    raw, valid = trajectory_features(calibrated, estimator.rate, estimator.config.features, frame)
     index = window_indices(valid, torch.zeros(valid.shape), estimator.config.window)
     with torch.no_grad():
         windows = estimator.normalise(gather_windows(raw, index, estimator.config.window))
         from_windows = sincos_to_phase(estimator.network.window_output(windows))
-    streamed, measured = stream_phases(estimator, calibrated)
+    streamed, measured = stream_phases(estimator, calibrated, frame)
     assert measured[index[:, 0], index[:, 1]].all()
     torch.testing.assert_close(from_windows, streamed[index[:, 0], index[:, 1]], atol=1e-6, rtol=0)
 

@@ -1,10 +1,12 @@
-# phase_rl's default estimator: the paper's network (w = 10, LSTM 128, dropout 0.2)
-# on causally scaled features (see docs/decisions.md).
+# phase_rl's default estimator: the paper's LSTM (128 units, dropout 0.2) run in streaming
+# mode (state carried sample to sample) on adaptively calibrated, phase-portrait-scaled
+# features (see docs/decisions.md).
 window: 10
 hidden_size: 128
 num_layers: 1
 dropout: 0.2
-streaming: false
+streaming: true
 features:
-  scale: running
-  time_constant_s: 2.0
+  scale: adaptive
+  time_constant_s: 3.0
+  running_axis: true

@@ -28,12 +28,19 @@ def masked_mean_cov(positions: torch.Tensor, valid: torch.Tensor | None = None) 
     return mean, cov
 
 
+def orient_like_labels(direction: torch.Tensor, frame: torch.Tensor | None = None) -> torch.Tensor:
+    """Flip ``direction [..., 3]`` so that its largest-magnitude component *in the lab frame*
+    is positive (the PC1 sign convention). ``frame [..., 3, 3]`` rotates lab coordinates into
+    the frame ``direction`` is expressed in (None: it is in the lab frame already)."""
+    lab = direction if frame is None else (frame.transpose(-1, -2) @ direction.unsqueeze(-1)).squeeze(-1)
+    largest = lab.gather(-1, lab.abs().argmax(-1, keepdim=True))
+    return direction * torch.where(largest < 0, -1.0, 1.0).to(direction.dtype)
+
+
 def principal_direction(cov: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Unit PC1 ``[..., 3]`` of a covariance (sign convention above) and its share of the variance."""
     eigenvalues, eigenvectors = torch.linalg.eigh(cov)
-    direction = eigenvectors[..., :, -1]
-    largest = direction.gather(-1, direction.abs().argmax(-1, keepdim=True))
-    direction = direction * torch.where(largest < 0, -1.0, 1.0).to(direction.dtype)
+    direction = orient_like_labels(eigenvectors[..., :, -1])
     share = eigenvalues[..., -1] / eigenvalues.sum(-1).clamp(min=torch.finfo(cov.dtype).tiny)
     return direction, share
 

@@ -9,33 +9,43 @@ Two scalings (``FeatureConfig.scale``):
 
 * ``"none"`` — the paper: features are the calibrated position (m) and velocity (m/s); the
   min-max :class:`Normaliser` fitted on train+val does the rest.
-* ``"running"`` — causal adaptive scaling: a running centre and a running RMS amplitude
-  (exponential, time constant ``time_constant_s``) are tracked per trajectory, and position
-  and velocity are divided by that amplitude. It makes the features invariant to a person's
-  amplitude and removes slow centre drift and the centre error of a short calibration buffer.
+* ``"adaptive"`` — phase_rl's default, causal adaptive calibration on top of the buffer's:
+  a running centre (two cascaded exponential averages, time constant ``time_constant_s``,
+  so little of the oscillation leaks into it), a running principal axis (exponential
+  covariance, one power-iteration step per sample, oriented by the labels' PC1 sign
+  convention in the lab frame), and running RMS amplitudes of position and of velocity.
+  Position and velocity are expressed in the running frame (axis on +x) and divided by
+  their amplitudes, like a phase portrait. This makes the features invariant to a
+  person's amplitude and frequency, and removes centre drift and the centre and axis
+  errors of a short calibration buffer.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import torch
 
+from phase_rl.signal.calibration import orient_like_labels, rotation_onto_x
+
 FEATURE_DIM = 6
+SCALES = ("none", "adaptive")
 
 
 @dataclass
 class FeatureConfig:
     """How positions become features (saved with every checkpoint)."""
 
-    scale: str = "running"
-    time_constant_s: float = 2.0
+    scale: str = "adaptive"
+    time_constant_s: float = 3.0
+    running_axis: bool = True
     prior_amplitude_m: float = 0.1
+    prior_frequency_hz: float = 0.7
 
     def __post_init__(self) -> None:
-        if self.scale not in ("none", "running"):
-            raise ValueError(f"features.scale must be 'none' or 'running', got {self.scale!r}")
+        if self.scale not in SCALES:
+            raise ValueError(f"features.scale must be one of {SCALES}, got {self.scale!r}")
 
 
 @dataclass
@@ -44,25 +54,45 @@ class FeatureState:
 
     last_position: torch.Tensor  # [..., 3] last valid calibrated position
     gap: torch.Tensor  # [...] samples since the last valid one (0 before the first)
-    centre: torch.Tensor  # [..., 3] running centre ("running" scale)
+    frame: torch.Tensor  # [..., 3, 3] the buffer calibration's rotation (lab -> calibrated)
+    centre: torch.Tensor  # [..., 3] running centre, first stage
+    centre2: torch.Tensor  # [..., 3] running centre, second stage
+    covariance: torch.Tensor  # [..., 3, 3] running covariance around the centre
+    axis: torch.Tensor  # [..., 3] running principal axis (unit, calibrated frame)
     mean_square: torch.Tensor  # [...] running mean squared distance to the centre
+    velocity_square: torch.Tensor  # [...] running mean squared velocity
 
     @classmethod
     def initial(cls, batch_shape, config: FeatureConfig, dtype=torch.float32, device=None) -> "FeatureState":
+        batch_shape = tuple(batch_shape)
+        a2 = config.prior_amplitude_m**2 / 2
+        w2 = (2 * math.pi * config.prior_frequency_hz) ** 2
+        e_x = torch.zeros(*batch_shape, 3, dtype=dtype, device=device)
+        e_x[..., 0] = 1.0
+        prior = torch.diag(torch.tensor([a2, 0.01 * a2, 0.01 * a2], dtype=dtype, device=device))
         return cls(
             last_position=torch.zeros(*batch_shape, 3, dtype=dtype, device=device),
-            gap=torch.zeros(*batch_shape, dtype=torch.long, device=device),
+            gap=torch.zeros(batch_shape, dtype=torch.long, device=device),
+            frame=torch.eye(3, dtype=dtype, device=device).expand(*batch_shape, 3, 3).clone(),
             centre=torch.zeros(*batch_shape, 3, dtype=dtype, device=device),
-            mean_square=torch.full(tuple(batch_shape), config.prior_amplitude_m**2 / 2, dtype=dtype, device=device),
+            centre2=torch.zeros(*batch_shape, 3, dtype=dtype, device=device),
+            covariance=prior.expand(*batch_shape, 3, 3).clone(),
+            axis=e_x,
+            mean_square=torch.full(batch_shape, a2, dtype=dtype, device=device),
+            velocity_square=torch.full(batch_shape, a2 * w2, dtype=dtype, device=device),
         )
 
     def reset_where(self, mask: torch.Tensor, config: FeatureConfig) -> None:
         """Reset, in place, the entries where ``mask [...]`` is True."""
         fresh = FeatureState.initial(mask.shape, config, self.last_position.dtype, self.last_position.device)
-        for name in ("last_position", "gap", "centre", "mean_square"):
-            old, new = getattr(self, name), getattr(fresh, name)
+        self.update_where(mask, fresh)
+
+    def update_where(self, mask: torch.Tensor, other: "FeatureState") -> None:
+        """Take, in place, ``other``'s state for the entries where ``mask [...]`` is True."""
+        for f in fields(self):
+            old, new = getattr(self, f.name), getattr(other, f.name)
             m = mask.reshape(mask.shape + (1,) * (old.dim() - mask.dim()))
-            setattr(self, name, torch.where(m, new, old))
+            setattr(self, f.name, torch.where(m, new, old))
 
 
 def feature_step(
@@ -78,31 +108,58 @@ def feature_step(
     steps = state.gap.clamp(min=1).to(position.dtype).unsqueeze(-1)
     velocity = (position - state.last_position) * (rate / steps)
     valid = seen & has_previous
-
-    centre, mean_square = state.centre, state.mean_square
-    if config.scale == "running":
-        alpha = 1.0 - math.exp(-1.0 / (config.time_constant_s * rate))
-        safe = torch.where(seen.unsqueeze(-1), position, centre)
-        centre = centre + alpha * (safe - centre)
-        mean_square = mean_square + alpha * (((safe - centre) ** 2).sum(-1) - mean_square) * seen.to(position.dtype)
-        amplitude = torch.sqrt(2 * mean_square).unsqueeze(-1)
-        features = torch.cat([(position - centre) / amplitude, velocity / amplitude], -1)
-    else:
-        features = torch.cat([position, velocity], -1)
-    features = torch.where(valid.unsqueeze(-1), features, torch.full_like(features, float("nan")))
-
     new_state = FeatureState(
         last_position=torch.where(seen.unsqueeze(-1), position, state.last_position),
         gap=torch.where(seen, torch.ones_like(state.gap), torch.where(has_previous, state.gap + 1, state.gap)),
-        centre=centre,
-        mean_square=mean_square,
+        frame=state.frame,
+        centre=state.centre,
+        centre2=state.centre2,
+        covariance=state.covariance,
+        axis=state.axis,
+        mean_square=state.mean_square,
+        velocity_square=state.velocity_square,
     )
+    if config.scale == "none":
+        features = torch.cat([position, velocity], -1)
+    else:
+        alpha = 1.0 - math.exp(-1.0 / (config.time_constant_s * rate))
+        seen_w = (alpha * seen.to(position.dtype)).unsqueeze(-1)
+        valid_w = alpha * valid.to(position.dtype)
+        safe = torch.where(seen.unsqueeze(-1), position, state.centre)
+        centre = state.centre + seen_w * (safe - state.centre)
+        centre2 = state.centre2 + seen_w * (centre - state.centre2)
+        offset = safe - centre2
+        mean_square = state.mean_square + seen_w[..., 0] * ((offset**2).sum(-1) - state.mean_square)
+        safe_velocity = torch.nan_to_num(velocity)
+        velocity_square = state.velocity_square + valid_w * ((safe_velocity**2).sum(-1) - state.velocity_square)
+        new_state.centre, new_state.centre2 = centre, centre2
+        new_state.mean_square, new_state.velocity_square = mean_square, velocity_square
+        if config.running_axis:
+            outer = offset.unsqueeze(-1) * offset.unsqueeze(-2)
+            covariance = state.covariance + seen_w.unsqueeze(-1) * (outer - state.covariance)
+            axis = (covariance @ state.axis.unsqueeze(-1)).squeeze(-1)
+            axis = orient_like_labels(axis / axis.norm(dim=-1, keepdim=True), state.frame)
+            new_state.covariance, new_state.axis = covariance, axis
+            to_running = rotation_onto_x(axis)
+            offset = (to_running @ offset.unsqueeze(-1)).squeeze(-1)
+            velocity = (to_running @ velocity.unsqueeze(-1)).squeeze(-1)
+        amplitude = torch.sqrt(2 * mean_square).unsqueeze(-1)
+        velocity_amplitude = torch.sqrt(2 * velocity_square).unsqueeze(-1)
+        features = torch.cat([offset / amplitude, velocity / velocity_amplitude], -1)
+    features = torch.where(valid.unsqueeze(-1), features, torch.full_like(features, float("nan")))
     return features, valid, new_state
 
 
-def features_offline(positions: torch.Tensor, rate: float, config: FeatureConfig) -> tuple[torch.Tensor, torch.Tensor]:
-    """Features ``[..., T, 6]`` and validity ``[..., T]`` of calibrated ``positions [..., T, 3]``."""
+def features_offline(
+    positions: torch.Tensor, rate: float, config: FeatureConfig, frame: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Features ``[..., T, 6]`` and validity ``[..., T]`` of calibrated ``positions [..., T, 3]``.
+
+    ``frame [..., 3, 3]`` is the rotation of their calibration (identity if None).
+    """
     state = FeatureState.initial(positions.shape[:-2], config, positions.dtype, positions.device)
+    if frame is not None:
+        state.frame = frame.to(positions.dtype).expand_as(state.frame).clone()
     features, valid = [], []
     for t in range(positions.shape[-2]):
         f, v, state = feature_step(state, positions[..., t, :], rate, config)

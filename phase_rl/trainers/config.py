@@ -12,8 +12,11 @@ class SupervisedConfig:
     epochs: int = 10
     batch_size: int = 32
     lr: float = 1e-3
+    lr_schedule: str = "constant"  # "constant" (paper) or "cosine" (annealed to 0 over the run)
     weight_decay: float = 0.0
     windows_per_epoch: int | None = None  # None: every window of the training set once
+    sequence_length: int = 100  # streaming mode: samples per training sequence (zero initial state)
+    validation_windows: int = 8192
     calibration: str = "trajectory"  # "trajectory" or "mixed" (also random first-l buffers)
     buffer_samples: list[int] = field(default_factory=lambda: [10, 20, 50, 100, 200, 300])
     logger: str = "csv"  # a torchrl logger: csv, tensorboard
@@ -35,28 +38,33 @@ class EvaluationConfig:
 
 @dataclass
 class DQNConfig:
-    """DQN on the Kuramoto env (TorchRL Collector + replay buffer + DQNLoss)."""
+    """DQN on the Kuramoto env (TorchRL Collector + replay buffer + DQNLoss).
 
-    total_frames: int = 300_000
-    frames_per_batch: int = 1000
-    num_envs: int = 16
-    num_collectors: int = 1
-    buffer_size: int = 100_000
+    Frames are env samples (dt each); a decision (transition) is control_period / dt samples.
+    ``frames_per_batch / num_envs`` must be a whole number of control periods.
+    """
+
+    total_frames: int = 2_880_000
+    frames_per_batch: int = 3200  # 32 envs x 100 samples (1 s) per collection
+    num_envs: int = 32
+    buffer_size: int = 100_000  # decision transitions
     batch_size: int = 128
-    utd_ratio: int = 1
+    replay_ratio: float = 8.0  # sampled transitions per new decision transition
     lr: float = 1e-3
-    gamma: float = 0.99
+    max_grad_norm: float = 10.0
+    gamma: float = 0.9  # per decision (control_period)
+    loss_function: str = "l2"  # DQNLoss: l2, l1, smooth_l1
     double_dqn: bool = True
     target_update: str = "soft"  # "soft" or "hard"
     tau: float = 0.005
-    hard_update_interval: int = 1000
+    hard_update_interval: int = 1000  # gradient steps
     eps_init: float = 1.0
     eps_end: float = 0.05
-    annealing_frames: int = 100_000
+    annealing_frames: int = 1_000_000
     hidden_sizes: list[int] = field(default_factory=lambda: [128, 64])
-    init_random_frames: int = 5000
-    logger: str = "csv"
-    log_every: int = 10
+    init_random_frames: int = 32_000
+    logger: str = "csv"  # a torchrl logger: csv, tensorboard ("" : none)
+    log_every: int = 10  # collections
     checkpoint: str | None = None  # where to also copy the final checkpoint (e.g. the shipped one)
 
 
@@ -70,6 +78,9 @@ class DQNEvalConfig:
     duration_s: float = 30.0
     seed: int = 1000
     baselines: list[str] = field(default_factory=lambda: ["no_agent", "fixed", "kuramoto", "phase_locking"])
+    phase_locking_gain: float = 2.0  # K, rad/s per rad of arg q
+    phase_locking_tau_s: float = 0.5  # time constant of the mean-field frequency estimate
+    figure: bool = True
 
 
 @dataclass

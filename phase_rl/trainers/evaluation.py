@@ -57,7 +57,7 @@ def evaluate_estimator(cfg: DictConfig, run: Run) -> None:
         summary, per_trajectory = score(phases, batch, mask)
         results[f"{name}_error_mean"], results[f"{name}_error_std"] = summary["mean"], summary["std"]
         results["sets"][name] = {"lstm": summary, "n_trajectories": len(splits[name])}
-        calibrated = calibrate(batch.positions, None)
+        calibrated, _ = calibrate(batch.positions, None)
         for baseline in eval_cfg.baselines:
             base_summary, _ = score(estimate_baseline(baseline, calibrated, rate), batch, mask)
             results["baselines"].setdefault(baseline, {})[name] = base_summary["mean"]
@@ -72,7 +72,7 @@ def evaluate_estimator(cfg: DictConfig, run: Run) -> None:
     for samples in eval_cfg.buffer_samples:
         phases, _ = estimate_offline(estimator, batch.positions, samples)
         summary, _ = score(phases, batch, mask)
-        calibrated = calibrate(batch.positions, samples)
+        calibrated, _ = calibrate(batch.positions, samples)
         portrait, _ = score(estimate_baseline("phase_portrait", calibrated, rate), batch, mask)
         results["buffer_errors"][str(samples)] = summary["mean"]
         results.setdefault("buffer_details", {})[str(samples)] = {

@@ -28,20 +28,23 @@ from phase_rl.signal.features import Normaliser
 
 log = logging.getLogger("phase_rl")
 
-VALIDATION_WINDOWS = 20_000
-SEQUENCE_LENGTH = 100  # streaming mode trains on sequences of this many samples
 
-
-def calibrated_copies(batch: LabelledBatch, mode: str, buffer_samples: list[int], seed: int) -> list[torch.Tensor]:
-    """Calibrated positions for training: whole-trajectory calibration, plus, in ``mixed``
-    mode, a copy calibrated from a buffer of the first l samples (l drawn per trajectory)."""
+def calibrated_copies(
+    batch: LabelledBatch, mode: str, buffer_samples: list[int], seed: int
+) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """(calibrated positions, rotations) for training: whole-trajectory calibration, plus, in
+    ``mixed`` mode, a copy calibrated from a buffer of the first l samples (l drawn per
+    trajectory; the samples before the buffer is full are withheld, as online)."""
     copies = [calibrate(batch.positions, None)]
     if mode == "mixed":
         rng = random.Random(seed)
-        rows = [
-            calibrate(batch.positions[i : i + 1], rng.choice(buffer_samples)) for i in range(batch.positions.shape[0])
-        ]
-        copies.append(torch.cat(rows))
+        rows = []
+        for i in range(batch.positions.shape[0]):
+            samples = rng.choice(buffer_samples)
+            calibrated, rotation = calibrate(batch.positions[i : i + 1], samples)
+            calibrated[:, : samples - 1] = float("nan")
+            rows.append((calibrated, rotation))
+        copies.append((torch.cat([c for c, _ in rows]), torch.cat([r for _, r in rows])))
     elif mode != "trajectory":
         raise ValueError(f"trainer.supervised.calibration must be 'trajectory' or 'mixed', got {mode!r}")
     return copies
@@ -87,14 +90,23 @@ def build_window_sets(cfg: DictConfig) -> tuple[dict[str, WindowSet], Normaliser
         copies = calibrated_copies(
             batch, cfg.trainer.supervised.calibration, list(cfg.trainer.supervised.buffer_samples), cfg.seed
         )
-        pairs = [trajectory_features(c, batch.rate, model_cfg.features) for c in copies]
+        pairs = [trajectory_features(c, batch.rate, model_cfg.features, frame) for c, frame in copies]
         features = torch.cat([f for f, _ in pairs])
         valid = torch.cat([v for _, v in pairs])
         raw[name] = (features, valid, batch.labels.repeat(len(copies), 1), batch.rate)
     normaliser = Normaliser.fit(torch.cat([raw["train"][0].flatten(0, 1), raw["val"][0].flatten(0, 1)]))
-    length = SEQUENCE_LENGTH if model_cfg.streaming else model_cfg.window
+    length = cfg.trainer.supervised.sequence_length if model_cfg.streaming else model_cfg.window
     sets = {name: WindowSet(f, v, labels, length) for name, (f, v, labels, _) in raw.items()}
     return sets, normaliser, raw["train"][3]
+
+
+def make_scheduler(optimiser: torch.optim.Optimizer, schedule: str, total_steps: int):
+    """The learning-rate schedule: constant (the paper) or cosine-annealed over the run."""
+    if schedule == "cosine":
+        return torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, T_max=max(1, total_steps))
+    if schedule == "constant":
+        return torch.optim.lr_scheduler.LambdaLR(optimiser, lambda _: 1.0)
+    raise ValueError(f"trainer.supervised.lr_schedule must be 'constant' or 'cosine', got {schedule!r}")
 
 
 def train_estimator(cfg: DictConfig, run: Run) -> None:
@@ -109,9 +121,10 @@ def train_estimator(cfg: DictConfig, run: Run) -> None:
     optimiser = torch.optim.Adam(estimator.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
     logger = get_logger(train_cfg.logger, logger_name=str(run.path("logs")), experiment_name="estimator")
     generator = torch.Generator().manual_seed(cfg.seed)
-    val_rows = torch.randperm(len(sets["val"]), generator=generator)[:VALIDATION_WINDOWS]
+    val_rows = torch.randperm(len(sets["val"]), generator=generator)[: train_cfg.validation_windows]
     per_epoch = min(train_cfg.windows_per_epoch or len(sets["train"]), len(sets["train"]))
     steps_per_epoch = max(1, per_epoch // train_cfg.batch_size)
+    scheduler = make_scheduler(optimiser, train_cfg.lr_schedule, steps_per_epoch * train_cfg.epochs)
 
     checkpoint = run.path("checkpoints", "estimator.pt")
     best, history, step = float("inf"), [], 0
@@ -125,6 +138,7 @@ def train_estimator(cfg: DictConfig, run: Run) -> None:
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()
+            scheduler.step()
             step += 1
             running += loss.item()
             if step % train_cfg.log_every == 0:

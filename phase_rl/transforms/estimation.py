@@ -12,15 +12,19 @@ keeps its per-oscillator state in the transform, and resets only the envs named 
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import torch
+from omegaconf import DictConfig
 from tensordict import TensorDictBase
 from torchrl.data import Binary, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
+from phase_rl.errors import PhaseRLError
 from phase_rl.estimator import StreamState, estimator_step
 from phase_rl.modules.estimator import TrainedEstimator
 from phase_rl.signal.calibration import Calibration
-from phase_rl.signal.motion import motion_from_phase
+from phase_rl.signal.motion import motion_from_phase, reference_parameters
 
 
 def reset_mask(tensordict: TensorDictBase | None, batch_shape: torch.Size, device) -> torch.Tensor:
@@ -35,8 +39,18 @@ class _PerSampleTransform(Transform):
     """A transform applied to every sample, on reset and on step alike."""
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        self.reset_state(reset_mask(tensordict, tensordict_reset.batch_size, tensordict_reset.device), tensordict_reset)
-        return self._call(tensordict_reset)
+        # Only the reset envs see their first sample; the others keep their state (TorchRL
+        # keeps their previous outputs when it merges a partial reset).
+        mask = reset_mask(tensordict, tensordict_reset.batch_size, tensordict_reset.device)
+        self.reset_state(mask, tensordict_reset)
+        return self.advance(tensordict_reset, mask)
+
+    def _call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self.advance(tensordict, None)
+
+    def advance(self, tensordict: TensorDictBase, rows: torch.Tensor | None) -> TensorDictBase:
+        """Process one sample; only the envs in ``rows [B]`` (None: all) update their state."""
+        raise NotImplementedError
 
     def reset_state(self, mask: torch.Tensor, tensordict: TensorDictBase) -> None:
         """Forget what the envs in ``mask [B]`` remember."""
@@ -61,7 +75,7 @@ class MotionSynthesis(_PerSampleTransform):
         self.noise_m = float(noise_m)
         self.generator = torch.Generator().manual_seed(seed)
 
-    def _call(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def advance(self, tensordict: TensorDictBase, rows: torch.Tensor | None) -> TensorDictBase:
         phase = tensordict.get(self.in_keys[0])
         tensordict.set(self.out_keys[0], motion_from_phase(phase.float(), self.alpha, self.beta, self.noise_m, self.generator))
         return tensordict
@@ -79,10 +93,10 @@ class CalibrationBuffer(_PerSampleTransform):
     """
 
     def __init__(self, samples: int = 3, in_key: str = "position", out_key: str = "position_cal",
-                 flag_key: str = "calibrated"):
+                 flag_key: str = "calibrated", rotation_key: str = "calibration_rotation"):
         if samples < 2:
             raise ValueError(f"transforms.calibration_samples must be >= 2, got {samples}")
-        super().__init__(in_keys=[in_key], out_keys=[out_key, flag_key])
+        super().__init__(in_keys=[in_key], out_keys=[out_key, flag_key, rotation_key])
         self.samples = int(samples)
         self.buffer = self.count = self.calibration = None
 
@@ -97,11 +111,13 @@ class CalibrationBuffer(_PerSampleTransform):
         self.count[mask] = 0
         self.buffer[mask] = float("nan")
 
-    def _call(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def advance(self, tensordict: TensorDictBase, rows: torch.Tensor | None) -> TensorDictBase:
         if self.buffer is None:
             self.reset_state(reset_mask(None, tensordict.batch_size, tensordict.device), tensordict)
         position = tensordict.get(self.in_keys[0]).double()
         filling = self.count < self.samples
+        if rows is not None:
+            filling = filling & rows.unsqueeze(-1)
         rows = filling.nonzero(as_tuple=True)
         self.buffer[rows + (self.count[filling],)] = position[filling]
         self.count = self.count + filling.long()
@@ -116,12 +132,14 @@ class CalibrationBuffer(_PerSampleTransform):
         calibrated = torch.where(ready.unsqueeze(-1), calibrated, torch.full_like(calibrated, float("nan")))
         tensordict.set(self.out_keys[0], calibrated.float())
         tensordict.set(self.out_keys[1], ready)
+        tensordict.set(self.out_keys[2], self.calibration.rotation.float())
         return tensordict
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         shape = observation_spec[self.in_keys[0]].shape
         self._add_spec(observation_spec, self.out_keys[0], shape)
         self._add_spec(observation_spec, self.out_keys[1], shape[:-1], torch.bool)
+        self._add_spec(observation_spec, self.out_keys[2], (*shape, 3))
         return observation_spec
 
 
@@ -133,8 +151,9 @@ class PhaseEstimator(_PerSampleTransform):
     and ``phase_est_valid`` is False; through a gap it is extrapolated (see estimator.py).
     """
 
-    def __init__(self, estimator: TrainedEstimator, in_key: str = "position_cal", out_key: str = "phase_est"):
-        super().__init__(in_keys=[in_key], out_keys=[out_key, f"{out_key}_valid"])
+    def __init__(self, estimator: TrainedEstimator, in_key: str = "position_cal", out_key: str = "phase_est",
+                 rotation_key: str = "calibration_rotation"):
+        super().__init__(in_keys=[in_key, rotation_key], out_keys=[out_key, f"{out_key}_valid"])
         self.estimator = estimator.eval()
         self.state: StreamState | None = None
 
@@ -145,11 +164,16 @@ class PhaseEstimator(_PerSampleTransform):
         rows = mask.unsqueeze(-1).expand(shape).reshape(-1)
         self.state.reset_where(rows, self.estimator)
 
-    def _call(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def advance(self, tensordict: TensorDictBase, rows: torch.Tensor | None) -> TensorDictBase:
         calibrated = tensordict.get(self.in_keys[0])
         if self.state is None:
             self.reset_state(reset_mask(None, tensordict.batch_size, tensordict.device), tensordict)
-        phase, _, self.state = estimator_step(self.estimator, self.state, calibrated.reshape(-1, 3))
+        self.state.features.frame = tensordict.get(self.in_keys[1]).reshape(-1, 3, 3)
+        phase, _, state = estimator_step(self.estimator, self.state, calibrated.reshape(-1, 3))
+        if rows is None:
+            self.state = state
+        else:
+            self.state.update_where(rows.unsqueeze(-1).expand(calibrated.shape[:-1]).reshape(-1), state)
         phase = phase.reshape(calibrated.shape[:-1])
         tensordict.set(self.out_keys[0], torch.nan_to_num(phase, nan=0.0))
         tensordict.set(self.out_keys[1], torch.isfinite(phase))
@@ -160,3 +184,38 @@ class PhaseEstimator(_PerSampleTransform):
         self._add_spec(observation_spec, self.out_keys[0], shape)
         self._add_spec(observation_spec, self.out_keys[1], shape, torch.bool)
         return observation_spec
+
+
+NOISE_UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+
+
+def reference_trajectory(cfg: DictConfig) -> torch.Tensor:
+    """Positions ``[T, 3]`` of ``cfg.transforms.motion.reference``: a recording path or ``<split>:<index>``."""
+    reference = str(cfg.transforms.motion.reference)
+    split, _, index = reference.partition(":")
+    if split in ("train", "val", "test") and index.isdigit():
+        from phase_rl.data.dataset import load_dataset, split_dataset
+
+        trajectories = split_dataset(load_dataset(cfg.data), cfg.data.split)[split]
+        if int(index) >= len(trajectories):
+            raise PhaseRLError(f"transforms.motion.reference: {reference!r}, but {split} has {len(trajectories)} trajectories")
+        return torch.from_numpy(trajectories[int(index)].positions)
+    from phase_rl.data.recordings import read_recording
+
+    if not Path(reference).exists():
+        raise PhaseRLError(f"transforms.motion.reference: {reference!r} is neither <split>:<index> nor an existing file")
+    return torch.from_numpy(read_recording(reference, marker=cfg.data.marker, unit=cfg.data.unit).require_data().positions)
+
+
+def estimation_transforms(cfg: DictConfig) -> list[Transform]:
+    """MotionSynthesis -> CalibrationBuffer -> PhaseEstimator, as ``cfg.transforms`` sets them."""
+    motion = cfg.transforms.motion
+    if motion.noise_unit not in NOISE_UNITS:
+        raise PhaseRLError(f"transforms.motion.noise_unit: {motion.noise_unit!r}, expected one of {list(NOISE_UNITS)}")
+    alpha, beta = reference_parameters(reference_trajectory(cfg))
+    estimator = TrainedEstimator.load(cfg.transforms.checkpoint, cfg.device)
+    return [
+        MotionSynthesis(alpha, beta, motion.noise * NOISE_UNITS[motion.noise_unit], seed=cfg.seed),
+        CalibrationBuffer(cfg.transforms.calibration_samples),
+        PhaseEstimator(estimator),
+    ]

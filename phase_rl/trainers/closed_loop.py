@@ -1,0 +1,133 @@
+"""The paper's closed-loop experiment (stage ``closed_loop``).
+
+For each group, the trained DQN agent runs ``trials`` x ``duration_s`` on fixed seeds twice:
+once seeing the true phases of the simulation (``transforms=true_phase``), once seeing the
+phases the LSTM estimates online from synthetic 3-D motion (``transforms=estimated_phase``).
+Reported: <r> for both, Student's t-test for independent samples, and the phase error in
+the loop (the paper's mean Delta theta).
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import scipy.stats
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from phase_rl.envs import make_env
+from phase_rl.modules.qnet import load_agent
+from phase_rl.run import Run
+from phase_rl.signal.circular import circular_error, set_summary
+from phase_rl.trainers.dqn_eval import _with_env, checkpoint_for, group_env_config, rollout, time_averaged_r
+
+log = logging.getLogger("phase_rl")
+
+PAPER = {
+    "group1": {"r_true": 0.7976, "r_est": 0.7973, "phase_error": 0.0645},
+    "group2": {"r_true": 0.4956, "r_est": 0.4962, "phase_error": 0.0922},
+}
+
+
+def with_transforms(cfg: DictConfig, env_cfg: DictConfig, transforms: str) -> DictConfig:
+    """``cfg`` with ``env_cfg`` as its env and ``conf/transforms/<transforms>.yaml`` as its chain."""
+    from phase_rl.train import CONF_DIR
+
+    out = _with_env(cfg, env_cfg)
+    out.transforms = OmegaConf.merge(out.transforms, OmegaConf.load(Path(CONF_DIR) / "transforms" / f"{transforms}.yaml"))
+    return out
+
+
+def run_closed_loop(cfg: DictConfig, run: Run) -> None:
+    ecfg = cfg.trainer.dqn_eval
+    results, traces = {}, {}
+    for group in ecfg.groups:
+        env_cfg = OmegaConf.create(OmegaConf.to_container(group_env_config(cfg, group), resolve=True))
+        env_cfg.episode_length_s = float(ecfg.duration_s)
+        actor = load_agent(checkpoint_for(cfg, run, group), actions=env_cfg.actions)
+        rollouts = {}
+        for chain in ("true_phase", "estimated_phase"):
+            env = make_env(with_transforms(cfg, env_cfg, chain), batch_size=[ecfg.trials], device=cfg.device, seed=ecfg.seed)
+            rollouts[chain] = rollout(env, actor, ecfg.duration_s, ecfg.seed)
+        r_true = time_averaged_r(rollouts["true_phase"])
+        r_est = time_averaged_r(rollouts["estimated_phase"])
+        estimated = rollouts["estimated_phase"]["next"]
+        valid = estimated["phase_est_valid"]
+        error = circular_error(estimated["phase_est"].double(), estimated["phase"].double())
+        per_trial_error = torch.stack([error[i][valid[i]].mean() for i in range(error.shape[0])])
+        true_summary, est_summary, error_summary = set_summary(r_true), set_summary(r_est), set_summary(per_trial_error)
+        p_value = float(scipy.stats.ttest_ind(r_true.numpy(), r_est.numpy()).pvalue)
+        results[group] = {
+            "r_true_mean": true_summary["mean"], "r_true_std": true_summary["std"],
+            "r_est_mean": est_summary["mean"], "r_est_std": est_summary["std"],
+            "r_difference": est_summary["mean"] - true_summary["mean"],
+            "p_value": p_value,
+            "phase_error_mean": error_summary["mean"], "phase_error_std": error_summary["std"],
+            "r_true_trials": r_true.tolist(), "r_est_trials": r_est.tolist(),
+        }
+        traces[group] = (rollouts, int(env_cfg.controlled))
+        log.info(
+            "closed loop %s: <r> true %.4f ± %.4f, estimated %.4f ± %.4f (p = %.3f), phase error %.4f rad",
+            group, true_summary["mean"], true_summary["std"], est_summary["mean"], est_summary["std"],
+            p_value, error_summary["mean"],
+        )
+    run.record({"groups": results, "closed_loop": {
+        "trials": ecfg.trials, "duration_s": ecfg.duration_s, "seed": ecfg.seed,
+        "calibration_samples": cfg.transforms.calibration_samples, "paper": PAPER,
+    }})
+    table = closed_loop_table(results)
+    run.path("closed_loop.md").write_text(table)
+    print(table)
+    for group, (rollouts, controlled) in traces.items():
+        plot_closed_loop(rollouts, group, controlled, float(cfg.env.dt), run.path("figures", f"closed_loop_{group}.png"))
+
+
+def closed_loop_table(results: dict) -> str:
+    lines = [
+        "| group | paper <r> true vs est | <r> true | <r> estimated | p (t-test) | paper phase error | phase error (rad) |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for group, entry in results.items():
+        paper = PAPER.get(group, {})
+        paper_r = f"{paper['r_true']:.4f} vs {paper['r_est']:.4f}" if paper else "—"
+        paper_e = f"{paper['phase_error']:.4f}" if paper else "—"
+        lines.append(
+            f"| {group} | {paper_r} | {entry['r_true_mean']:.4f} ± {entry['r_true_std']:.4f} "
+            f"| {entry['r_est_mean']:.4f} ± {entry['r_est_std']:.4f} | {entry['p_value']:.3f} | {paper_e} "
+            f"| {entry['phase_error_mean']:.4f} ± {entry['phase_error_std']:.4f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def plot_closed_loop(rollouts: dict, group: str, controlled: int, dt: float, path: Path) -> None:
+    """The paper's figure: estimation error per oscillator, difference in r, omega_a, the 3-D motion."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    true, estimated = rollouts["true_phase"]["next"], rollouts["estimated_phase"]["next"]
+    t = torch.arange(true["r"].shape[1]) * dt
+    error = circular_error(estimated["phase_est"][0].double(), estimated["phase"][0].double())
+    error[~estimated["phase_est_valid"][0]] = float("nan")
+    fig = plt.figure(figsize=(11, 7))
+    ax = fig.add_subplot(2, 2, 1)
+    ax.plot(t, error, lw=0.6)
+    ax.set(xlabel="time (s)", ylabel="|θ − θ̂| (rad)", title=f"{group}: estimation error per oscillator")
+    ax = fig.add_subplot(2, 2, 2)
+    ax.plot(t, estimated["r"][0, :, 0] - true["r"][0, :, 0], "C3", lw=0.8)
+    ax.set(xlabel="time (s)", ylabel="r_est − r_true", title="difference in order parameter")
+    ax = fig.add_subplot(2, 2, 3)
+    ax.plot(t, true["omega"][0, :, controlled], "k", label="true phases")
+    ax.plot(t, estimated["omega"][0, :, controlled], "C1", label="estimated phases")
+    ax.set(xlabel="time (s)", ylabel="ω_a (rad/s)", title="control input")
+    ax.legend(fontsize=8)
+    ax = fig.add_subplot(2, 2, 4, projection="3d")
+    seconds = int(5 / dt)
+    for i, position in enumerate(estimated["position"][0, :seconds].unbind(1)):
+        ax.plot(*position.T.numpy(), lw=0.6, color=f"C{i % 10}")
+    ax.set(title="synthetic 3-D motion (5 s)", xlabel="x (m)", ylabel="y (m)", zlabel="z (m)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

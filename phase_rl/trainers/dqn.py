@@ -1,0 +1,221 @@
+"""The ``dqn`` stage: a DQN agent that steers one oscillator of a Kuramoto network to synchrony.
+
+The loop is the one of TorchRL's own DQN examples, written out:
+
+    collect (every 0.01 s sample) → keep the decision transitions → extend the replay buffer
+    → n gradient updates → target-network update → log → collector.update_policy_weights_()
+
+The env steps at every sample (so phase-estimation transforms see every sample); the
+action only acts on decision samples (every ``control_period``). The DQN learns from
+decision transitions: ``decision_transitions`` turns each control period of the collected
+batch into one (s, a, r̄, s') with r̄ the mean of r over the period's samples and s' the
+state at the next decision.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from pathlib import Path
+
+import torch
+import tqdm
+from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictSequential
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
+from torchrl.modules import EGreedyModule
+from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate
+from torchrl.record.loggers import get_logger
+
+from phase_rl.envs import make_env
+from phase_rl.errors import PhaseRLError
+from phase_rl.modules.qnet import make_qvalue_actor, save_agent
+from phase_rl.run import Run
+
+log = logging.getLogger("phase_rl")
+
+
+def decision_transitions(batch: TensorDictBase, samples_per_decision: int) -> TensorDict:
+    """One transition per control period of a collected batch [N, T] (T a multiple of K).
+
+    Returns a TensorDict [N, T / K] with ``observation`` and ``action`` of the decision
+    sample, ``("next", "reward")`` the mean reward over the K samples of the period, and
+    ``("next", ...)`` observation / done / terminated / truncated after its last sample.
+    """
+    k = samples_per_decision
+    n, t = batch.shape
+    if t % k:
+        raise PhaseRLError(f"trainer.dqn: {t} samples per env and batch is not a multiple of the {k} of a decision")
+    chunks = batch.reshape(n, t // k, k)
+    if not bool(chunks["decision"][:, :, 0].all()):
+        raise PhaseRLError("trainer.dqn: collected batch is not aligned with decisions (decision flag missing)")
+    if k > 1 and bool(chunks["next", "done"][:, :, :-1].any()):
+        raise PhaseRLError("trainer.dqn: an episode ended inside a control period")
+    first, last = chunks[:, :, 0], chunks[:, :, -1]
+    nxt = last["next"]
+    return TensorDict(
+        {
+            "observation": first["observation"],
+            "action": first["action"],
+            "next": {
+                "observation": nxt["observation"],
+                "reward": chunks["next", "reward"].mean(dim=2),
+                "done": nxt["done"],
+                "terminated": nxt["terminated"],
+                "truncated": nxt["truncated"],
+            },
+        },
+        batch_size=[n, t // k],
+    )
+
+
+def _logger(kind: str, run: Run):
+    if not kind:
+        return None
+    if kind == "tensorboard":
+        try:
+            import tensorboard  # noqa: F401
+        except ImportError:
+            log.warning("tensorboard is not installed: logging to CSV")
+            kind = "csv"
+    return get_logger(kind, logger_name=str(run.path("logs")), experiment_name="dqn")
+
+
+def train_dqn(cfg: DictConfig, run: Run) -> Path:
+    """Train a DQN agent on ``cfg.env``; writes ``dqn/agent.pt`` (and ``trainer.dqn.checkpoint``)."""
+    dcfg = cfg.trainer.dqn
+    torch.manual_seed(cfg.seed)
+    env = make_env(cfg, batch_size=[dcfg.num_envs], device=cfg.device, seed=cfg.seed)
+    base = env.base_env
+    k = base.samples_per_decision
+    if dcfg.frames_per_batch % dcfg.num_envs or (dcfg.frames_per_batch // dcfg.num_envs) % k:
+        raise PhaseRLError(
+            f"trainer.dqn.frames_per_batch: {dcfg.frames_per_batch} must be num_envs ({dcfg.num_envs}) x a multiple "
+            f"of the {k} samples of a decision"
+        )
+    if dcfg.target_update not in ("soft", "hard"):
+        raise PhaseRLError(f"trainer.dqn.target_update: {dcfg.target_update!r} is not 'soft' or 'hard'")
+    decisions_per_batch = dcfg.frames_per_batch // k
+    updates_per_batch = max(1, round(dcfg.replay_ratio * decisions_per_batch / dcfg.batch_size))
+
+    # --- modules: greedy actor, exploration, loss, target updater, optimiser
+    actor = make_qvalue_actor(len(base.action_values), dcfg.hidden_sizes)
+    greedy = EGreedyModule(
+        env.action_spec,
+        eps_init=float(dcfg.eps_init),
+        eps_end=float(dcfg.eps_end),
+        annealing_num_steps=dcfg.annealing_frames,
+    )
+    policy = TensorDictSequential(actor, greedy)
+    loss_module = DQNLoss(
+        actor,
+        loss_function=dcfg.loss_function,
+        delay_value=True,
+        double_dqn=dcfg.double_dqn,
+        action_space="categorical",
+    )
+    loss_module.make_value_estimator(gamma=dcfg.gamma)
+    if dcfg.target_update == "soft":
+        target_updater = SoftUpdate(loss_module, tau=dcfg.tau)
+    else:
+        target_updater = HardUpdate(loss_module, value_network_update_interval=dcfg.hard_update_interval)
+    optimizer = torch.optim.Adam(loss_module.parameters(), lr=dcfg.lr)
+
+    # --- data: collector over the batched env, replay buffer of decision transitions
+    collector = Collector(
+        env,
+        policy,
+        frames_per_batch=dcfg.frames_per_batch,
+        total_frames=dcfg.total_frames,
+        init_random_frames=dcfg.init_random_frames,
+        device=cfg.device,
+        auto_register_policy_transforms=False,  # the policy is memoryless: no InitTracker needed
+    )
+    replay_buffer = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(dcfg.buffer_size, device=cfg.device),
+        sampler=RandomSampler(),
+        batch_size=dcfg.batch_size,
+    )
+    logger = _logger(dcfg.logger, run)
+
+    frames = 0
+    updates = 0
+    start = time.perf_counter()
+    progress = tqdm.tqdm(total=dcfg.total_frames, disable=not cfg.progress, desc=f"dqn {base.name}", unit="frame")
+    r_recent = float("nan")
+    for i, data in enumerate(collector):
+        frames += data.numel()
+        progress.update(data.numel())
+        transitions = decision_transitions(data, k)
+        replay_buffer.extend(transitions.reshape(-1))
+        greedy.step(data.numel())
+
+        losses = []
+        if frames >= dcfg.init_random_frames:
+            for _ in range(updates_per_batch):
+                sample = replay_buffer.sample()
+                loss = loss_module(sample)["loss"]
+                optimizer.zero_grad()
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(loss_module.parameters(), dcfg.max_grad_norm)
+                optimizer.step()
+                target_updater.step()
+                losses.append(loss.detach())
+                updates += 1
+
+        r_recent = transitions["next", "reward"].mean().item()
+        if logger is not None and i % dcfg.log_every == 0:
+            logger.log_scalar("train/r_mean", r_recent, step=frames)
+            logger.log_scalar("train/epsilon", greedy.eps.item(), step=frames)
+            logger.log_scalar("train/updates", updates, step=frames)
+            logger.log_scalar("train/fps", frames / (time.perf_counter() - start), step=frames)
+            if losses:
+                logger.log_scalar("train/loss", torch.stack(losses).mean().item(), step=frames)
+        progress.set_postfix(r=f"{r_recent:.3f}", eps=f"{greedy.eps.item():.2f}")
+        collector.update_policy_weights_()
+    progress.close()
+    collector.shutdown()
+    seconds = time.perf_counter() - start
+
+    path = save_agent(
+        run.path("dqn", f"agent_{base.name}.pt"),
+        actor,
+        actions=base.action_values,
+        hidden_sizes=dcfg.hidden_sizes,
+        env_name=base.name,
+        env_config=OmegaConf.to_container(cfg.env, resolve=True),
+        trainer_config=OmegaConf.to_container(dcfg, resolve=True),
+        extra={"frames": frames, "seed": int(cfg.seed)},
+    )
+    if dcfg.checkpoint:
+        shipped = save_agent(
+            dcfg.checkpoint,
+            actor,
+            actions=base.action_values,
+            hidden_sizes=dcfg.hidden_sizes,
+            env_name=base.name,
+            env_config=OmegaConf.to_container(cfg.env, resolve=True),
+            trainer_config=OmegaConf.to_container(dcfg, resolve=True),
+            extra={"frames": frames, "seed": int(cfg.seed)},
+        )
+        log.info("checkpoint copied to %s", shipped)
+    run.artifacts.setdefault("dqn_checkpoints", {})[base.name] = path
+    run.record(
+        {
+            "dqn": {
+                base.name: {
+                    "frames": frames,
+                    "decisions": frames // k,
+                    "updates": updates,
+                    "train_seconds": round(seconds, 2),
+                    "final_train_r_mean": r_recent if math.isfinite(r_recent) else None,
+                    "checkpoint": str(path),
+                }
+            }
+        }
+    )
+    log.info("dqn %s: %d frames in %.1f s, checkpoint %s", base.name, frames, seconds, path)
+    return path

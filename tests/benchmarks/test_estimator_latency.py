@@ -1,0 +1,113 @@
+"""Latency of online phase estimation and of one closed-loop decision, one thread.
+
+Run: python -m pytest tests/benchmarks -m benchmark
+Floors (issues): ``OnlinePhaseEstimator.step`` for 8 trajectories <= 100 us median;
+one decision (synthesis + calibration + estimator + DQN, B = 1, M = 8) <= 200 us median;
+env with the full chain, B = 256, M = 8, >= 1e5 oscillator-steps/s.
+Baseline measured in the same run: one bare ``torch.nn.LSTMCell`` step of the same size
+(the floor any LSTM estimator pays).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from phase_rl.estimator import OnlinePhaseEstimator
+from phase_rl.modules.estimator import TrainedEstimator
+
+pytestmark = pytest.mark.benchmark
+N = 8
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    torch.set_num_threads(1)
+
+
+def _median_us(benchmark) -> float:
+    median = benchmark.stats.stats.median * 1e6
+    benchmark.extra_info["median_us"] = median
+    return median
+
+
+def test_bare_lstm_cell_step(benchmark):
+    cell = torch.nn.LSTMCell(6, TrainedEstimator.load().config.hidden_size)
+    x, h, c = torch.randn(N, 6), torch.zeros(N, cell.hidden_size), torch.zeros(N, cell.hidden_size)
+    with torch.no_grad():
+        benchmark(cell, x, (h, c))
+    print(f"\nbare LSTMCell step, {N} rows: {_median_us(benchmark):.1f} us median")
+
+
+@pytest.mark.parametrize("streaming", [True, False], ids=["shipped-streaming", "window-of-10"])
+def test_online_step_8_trajectories(benchmark, streaming):
+    estimator = TrainedEstimator.load()
+    if estimator.config.streaming != streaming:
+        estimator = TrainedEstimator(
+            type(estimator.config)(**{**estimator.config.__dict__, "streaming": streaming}), estimator.normaliser, estimator.rate
+        ).eval()
+    online = OnlinePhaseEstimator(estimator, calibration_samples=20)
+    online.reset(N)
+    rng = np.random.default_rng(0)
+    t = np.arange(400) / 100
+    positions = 0.1 * np.cos(2 * np.pi * 0.8 * t)[:, None, None] * np.ones((1, N, 3)) + rng.normal(0, 1e-3, (400, N, 3))
+    for sample in positions[:100]:
+        online.step(sample)
+    samples = iter(np.tile(positions[100:], (200, 1, 1)))
+    benchmark(lambda: online.step(next(samples)))
+    median = _median_us(benchmark)
+    print(f"\nOnlinePhaseEstimator.step, {N} trajectories, streaming={streaming}: {median:.1f} us median")
+
+
+def _closed_loop_env(batch: int):
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    import phase_rl.config  # noqa: F401
+    from phase_rl.envs import make_env
+    from phase_rl.train import CONF_DIR
+
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(CONF_DIR, version_base="1.3"):
+        cfg = compose("config", overrides=["transforms=estimated_phase", "data=tiny", "transforms.motion.reference=test:0"])
+    return cfg, make_env(cfg, batch_size=[batch])
+
+
+def test_one_decision_b1_m8(benchmark):
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from phase_rl.modules.qnet import load_agent, shipped_checkpoint
+
+    cfg, env = _closed_loop_env(1)
+    actor = load_agent(shipped_checkpoint("group1"), actions=cfg.env.actions)
+    td = env.reset()
+    for _ in range(20):
+        td = env.rand_step(td)["next"]
+
+    def decision():
+        nonlocal td
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            td = env.step(actor(td))["next"]
+
+    benchmark(decision)
+    median = _median_us(benchmark)
+    p99 = float(np.percentile(benchmark.stats.stats.data, 99)) * 1e6
+    benchmark.extra_info["p99_us"] = p99
+    print(f"\none decision (env step + synthesis + calibration + LSTM + DQN), B=1, M=8: {median:.1f} us median, {p99:.1f} us p99")
+
+
+def test_env_with_full_chain_b256(benchmark):
+    cfg, env = _closed_loop_env(256)
+    td = env.reset()
+    action = TensorDict({"action": torch.zeros(256, dtype=torch.long)}, batch_size=[256])
+
+    def step():
+        nonlocal td
+        td = env.step(td.update(action))["next"]
+
+    benchmark(step)
+    rate = 256 * 8 / benchmark.stats.stats.mean
+    benchmark.extra_info["oscillator_steps_per_s"] = rate
+    print(f"\nenv + full chain, B=256, M=8: {rate:.3g} oscillator-steps/s")

@@ -1,0 +1,76 @@
+"""The closed-loop chain MotionSynthesis -> CalibrationBuffer -> PhaseEstimator inside the env."""
+
+import torch
+from torchrl.envs import Compose, TransformedEnv, check_env_specs
+
+from phase_rl.envs.kuramoto import KuramotoEnv
+from phase_rl.estimator import estimate_offline
+from phase_rl.signal.circular import circular_error
+from phase_rl.signal.motion import motion_from_phase, reference_parameters
+from phase_rl.transforms.estimation import CalibrationBuffer, MotionSynthesis, PhaseEstimator
+from phase_rl.transforms.sync_observation import SyncObservation
+from test_estimator import untrained
+
+GROUP1 = dict(natural_frequencies=[4.2568, 4.3143, 4.6691, 4.2951, 4.3623, 2.9433, 4.2184], coupling=1.25 / 7)
+ALPHA, BETA = torch.tensor([0.0, 0.0, 1.2]), torch.tensor([0.15, 0.03, 0.0])
+
+
+def chain_env(batch, estimator, samples=3, streaming=False):
+    base = KuramotoEnv(batch_size=[batch], seed=3, **GROUP1)
+    chain = Compose(
+        MotionSynthesis(ALPHA, BETA, noise_m=0.001, seed=1),
+        CalibrationBuffer(samples),
+        PhaseEstimator(estimator),
+        SyncObservation(phase_key="phase_est"),
+    )
+    return TransformedEnv(base, chain)
+
+
+def sequence(td, key):
+    """The values a transform saw: the reset sample, then every step's next sample."""
+    return torch.cat([td[key][:, :1], td["next", key]], 1)
+
+
+def test_specs_of_the_full_chain():
+    for batch in (1, 4):
+        check_env_specs(chain_env(batch, untrained()))
+
+
+def test_phase_estimator_in_the_env_equals_the_offline_evaluation():
+    estimator = untrained()
+    env = chain_env(2, estimator, samples=3)
+    td = env.rollout(150)
+    positions = sequence(td, "position")  # [B, T, M, 3]
+    b, t, m, _ = positions.shape
+    offline, _ = estimate_offline(estimator, positions.permute(0, 2, 1, 3).reshape(b * m, t, 3).double(), 3)
+    offline = offline.reshape(b, m, t).permute(0, 2, 1)
+    online, valid = sequence(td, "phase_est"), sequence(td, "phase_est_valid")
+    assert valid[:, 20:].all() and not valid[:, :12].any()
+    torch.testing.assert_close(online[valid], offline[valid], atol=1e-5, rtol=0)
+    assert (online[~valid] == 0).all()
+
+
+def test_partial_reset_resets_only_the_masked_env():
+    env = chain_env(2, untrained())
+    td = env.reset()
+    for _ in range(30):
+        td = env.step_and_maybe_reset(td.set("action", torch.zeros(2, dtype=torch.long)))[1]
+    calibration, estimator = env.transform[1], env.transform[2]
+    run_before = estimator.state.run.clone()
+    counts_before = calibration.count.clone()
+    mask = torch.tensor([[True], [False]])
+    env.reset(td.set("_reset", mask))
+    assert (calibration.count[0] == 1).all() and torch.equal(calibration.count[1], counts_before[1])
+    m = calibration.count.shape[1]
+    assert (estimator.state.run[:m] == 0).all() and torch.equal(estimator.state.run[m:], run_before[m:])
+
+
+def test_motion_synthesis_follows_the_reference_shape():
+    t = torch.arange(0, 20, 0.01)
+    reference = torch.stack([0.2 * torch.cos(t), 0.05 * torch.sin(t), 0.01 * torch.cos(2 * t)], -1) + torch.tensor([1.0, 2.0, 0.5])
+    alpha, beta = reference_parameters(reference.double())
+    torch.testing.assert_close(beta[:2], torch.tensor([0.2, 0.05 / 3], dtype=torch.float64), atol=2e-3, rtol=0)
+    phase = torch.linspace(-3, 3, 7)
+    x = motion_from_phase(phase, alpha, beta, noise=0.0)
+    recovered = torch.atan2((x[:, 1] - alpha[1].float()) / beta[1].float(), (x[:, 0] - alpha[0].float()) / beta[0].float())
+    assert circular_error(recovered, phase).max() < 1e-5
