@@ -30,12 +30,17 @@ PAPER = {
 }
 
 
-def with_transforms(cfg: DictConfig, env_cfg: DictConfig, transforms: str) -> DictConfig:
-    """``cfg`` with ``env_cfg`` as its env and ``conf/transforms/<transforms>.yaml`` as its chain."""
+def with_transforms(cfg: DictConfig, run: Run, env_cfg: DictConfig, transforms: str) -> DictConfig:
+    """``cfg`` with ``env_cfg`` as its env and ``conf/transforms/<transforms>.yaml`` as its chain.
+
+    The estimator is ``transforms.checkpoint``, else the one this run trained, else the shipped one.
+    """
     from phase_rl.train import CONF_DIR
 
     out = _with_env(cfg, env_cfg)
     out.transforms = OmegaConf.merge(out.transforms, OmegaConf.load(Path(CONF_DIR) / "transforms" / f"{transforms}.yaml"))
+    if out.transforms.checkpoint is None:
+        out.transforms.checkpoint = run.artifacts.get("estimator_checkpoint")
     return out
 
 
@@ -48,7 +53,7 @@ def run_closed_loop(cfg: DictConfig, run: Run) -> None:
         actor = load_agent(checkpoint_for(cfg, run, group), actions=env_cfg.actions)
         rollouts = {}
         for chain in ("true_phase", "estimated_phase"):
-            env = make_env(with_transforms(cfg, env_cfg, chain), batch_size=[ecfg.trials], device=cfg.device, seed=ecfg.seed)
+            env = make_env(with_transforms(cfg, run, env_cfg, chain), batch_size=[ecfg.trials], device=cfg.device, seed=ecfg.seed)
             rollouts[chain] = rollout(env, actor, ecfg.duration_s, ecfg.seed)
         r_true = time_averaged_r(rollouts["true_phase"])
         r_est = time_averaged_r(rollouts["estimated_phase"])

@@ -65,7 +65,12 @@ class DQNConfig:
     init_random_frames: int = 32_000
     logger: str = "csv"  # a torchrl logger: csv, tensorboard ("" : none)
     log_every: int = 10  # collections
-    checkpoint: str | None = None  # where to also copy the final checkpoint (e.g. the shipped one)
+    # validation: greedy rollouts on seeds other than trainer.dqn_eval.seed; the best agent is kept
+    eval_every_frames: int = 288_000  # 0: no validation, the last agent is saved
+    eval_trials: int = 8
+    eval_duration_s: float = 30.0
+    eval_seed: int = 54321
+    checkpoint: str | None = None  # where to also copy the saved checkpoint (e.g. the shipped one)
 
 
 @dataclass

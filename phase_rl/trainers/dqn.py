@@ -10,10 +10,15 @@ action only acts on decision samples (every ``control_period``). The DQN learns 
 decision transitions: ``decision_transitions`` turns each control period of the collected
 batch into one (s, a, r̄, s') with r̄ the mean of r over the period's samples and s' the
 state at the next decision.
+
+Every ``eval_every_frames`` the greedy agent is validated (⟨r⟩ over ``eval_trials`` runs of
+``eval_duration_s`` on ``eval_seed``, seeds the evaluation stage never uses) and the agent
+with the best validation ⟨r⟩ is the one saved.
 """
 
 from __future__ import annotations
 
+import copy
 import logging
 import math
 import time
@@ -70,6 +75,13 @@ def decision_transitions(batch: TensorDictBase, samples_per_decision: int) -> Te
         },
         batch_size=[n, t // k],
     )
+
+
+def validate(env, actor, duration_s: float, seed: int) -> float:
+    """⟨r⟩ of the greedy actor over ``env``'s batch, from a reset seeded ``seed`` (validation seeds)."""
+    from phase_rl.trainers.dqn_eval import rollout, time_averaged_r
+
+    return time_averaged_r(rollout(env, actor, duration_s, seed)).mean().item()
 
 
 def _logger(kind: str, run: Run):
@@ -140,6 +152,11 @@ def train_dqn(cfg: DictConfig, run: Run) -> Path:
         batch_size=dcfg.batch_size,
     )
     logger = _logger(dcfg.logger, run)
+    validation_env = None
+    if dcfg.eval_every_frames:
+        validation_env = make_env(cfg, batch_size=[dcfg.eval_trials], device=cfg.device, seed=dcfg.eval_seed)
+    best = {"r": -math.inf, "frames": 0, "state_dict": None}
+    next_eval = dcfg.eval_every_frames
 
     frames = 0
     updates = 0
@@ -174,34 +191,36 @@ def train_dqn(cfg: DictConfig, run: Run) -> Path:
             logger.log_scalar("train/fps", frames / (time.perf_counter() - start), step=frames)
             if losses:
                 logger.log_scalar("train/loss", torch.stack(losses).mean().item(), step=frames)
+        if validation_env is not None and (frames >= next_eval or frames >= dcfg.total_frames):
+            next_eval += dcfg.eval_every_frames
+            r_val = validate(validation_env, actor, dcfg.eval_duration_s, dcfg.eval_seed)
+            if r_val > best["r"]:
+                best = {"r": r_val, "frames": frames, "state_dict": copy.deepcopy(actor.state_dict())}
+            if logger is not None:
+                logger.log_scalar("eval/r_mean", r_val, step=frames)
+            log.info("dqn %s: %d frames, validation <r> = %.4f (best %.4f at %d)", base.name, frames, r_val,
+                     best["r"], best["frames"])
         progress.set_postfix(r=f"{r_recent:.3f}", eps=f"{greedy.eps.item():.2f}")
         collector.update_policy_weights_()
     progress.close()
     collector.shutdown()
     seconds = time.perf_counter() - start
+    if best["state_dict"] is not None:
+        actor.load_state_dict(best["state_dict"])  # the agent with the best validation <r>
 
-    path = save_agent(
-        run.path("dqn", f"agent_{base.name}.pt"),
-        actor,
+    extra = {"frames": frames, "seed": int(cfg.seed), "saved_at_frames": best["frames"] or frames,
+             "validation_r_mean": best["r"] if best["state_dict"] is not None else None}
+    checkpoint = dict(
         actions=base.action_values,
         hidden_sizes=dcfg.hidden_sizes,
         env_name=base.name,
         env_config=OmegaConf.to_container(cfg.env, resolve=True),
         trainer_config=OmegaConf.to_container(dcfg, resolve=True),
-        extra={"frames": frames, "seed": int(cfg.seed)},
+        extra=extra,
     )
+    path = save_agent(run.path("dqn", f"agent_{base.name}.pt"), actor, **checkpoint)
     if dcfg.checkpoint:
-        shipped = save_agent(
-            dcfg.checkpoint,
-            actor,
-            actions=base.action_values,
-            hidden_sizes=dcfg.hidden_sizes,
-            env_name=base.name,
-            env_config=OmegaConf.to_container(cfg.env, resolve=True),
-            trainer_config=OmegaConf.to_container(dcfg, resolve=True),
-            extra={"frames": frames, "seed": int(cfg.seed)},
-        )
-        log.info("checkpoint copied to %s", shipped)
+        log.info("checkpoint copied to %s", save_agent(dcfg.checkpoint, actor, **checkpoint))
     run.artifacts.setdefault("dqn_checkpoints", {})[base.name] = path
     run.record(
         {
@@ -212,6 +231,8 @@ def train_dqn(cfg: DictConfig, run: Run) -> Path:
                     "updates": updates,
                     "train_seconds": round(seconds, 2),
                     "final_train_r_mean": r_recent if math.isfinite(r_recent) else None,
+                    "validation_r_mean": extra["validation_r_mean"],
+                    "saved_at_frames": extra["saved_at_frames"],
                     "checkpoint": str(path),
                 }
             }

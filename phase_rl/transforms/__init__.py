@@ -1,0 +1,5 @@
+"""Transforms between the Kuramoto env and the agent."""
+
+from phase_rl.transforms.sync_observation import SyncObservation
+
+__all__ = ["SyncObservation"]
