@@ -14,9 +14,6 @@ hydra:
     dir: outputs/${name}/${now:%Y-%m-%d_%H-%M-%S}
   sweep:
     dir: multirun/${name}/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${hydra.job.num}_${hydra.job.override_dirname}
+    subdir: ${hydra.job.num}
   job:
     chdir: false
-    config:
-      override_dirname:
-        exclude_keys: [+experiment, experiment]

@@ -7,13 +7,16 @@ run directory; each stage records its metrics into ``results.json`` there.
 from __future__ import annotations
 
 import importlib
+import json
 import logging
 import sys
+import traceback
 from pathlib import Path
 
 import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
+from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 
 import phase_rl.config  # noqa: F401  (registers the schemas)
@@ -51,17 +54,37 @@ def run_stages(cfg: DictConfig, run_dir: Path) -> Run:
     for name, stage in zip(cfg.stages, stages):
         log.info("stage %s", name)
         stage(cfg, run)
+    run.record({"finished": True})  # every stage done (phase_rl.report tells killed jobs apart)
     return run
+
+
+def record_failure(hydra_cfg: DictConfig, run_dir: Path, error: Exception) -> None:
+    """A failed job of a sweep: one line on stderr and ``failed.json`` in its directory."""
+    overrides = list(hydra_cfg.overrides.task)
+    lines = str(error).strip().splitlines()
+    message = lines[0] if lines else type(error).__name__
+    failure = {"job": hydra_cfg.job.num, "overrides": overrides, "error": message}
+    if not isinstance(error, PhaseRLError):  # a bug, not a user's mistake: keep the traceback
+        failure["error"] = message = f"{type(error).__name__}: {message}"
+        failure["traceback"] = traceback.format_exc()
+    atomic_write_text(run_dir / "failed.json", json.dumps(failure, indent=2) + "\n")
+    print(f"job {hydra_cfg.job.num} ({' '.join(overrides)}) failed: {message}", file=sys.stderr)
 
 
 @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")
 def main(cfg: DictConfig) -> None:
-    run_dir = Path(HydraConfig.get().runtime.output_dir)
+    hydra_cfg = HydraConfig.get()
+    run_dir = Path(hydra_cfg.runtime.output_dir)
     try:
         run_stages(cfg, run_dir)
-    except PhaseRLError as error:
-        print(f"error: {error}", file=sys.stderr)
-        sys.exit(2)
+    except Exception as error:
+        if hydra_cfg.mode == RunMode.MULTIRUN:  # one failed job must not stop the sweep
+            record_failure(hydra_cfg, run_dir, error)
+            return
+        if isinstance(error, PhaseRLError):
+            print(f"error: {error}", file=sys.stderr)
+            sys.exit(2)
+        raise
     print(f"run directory: {run_dir}")
 
 

@@ -8,8 +8,8 @@ from dataclasses import dataclass, field
 @dataclass
 class MotionConfig:
     reference: str = "test:0"  # a recording path, or "<split>:<index>" of the dataset
-    noise: float = 0.1  # the paper's sigma = 0.1, read in noise_unit (cm: 1 mm, mid-range of mocap noise)
-    noise_unit: str = "cm"
+    noise: float = 0.1  # the paper's sigma = 0.1, in the unit of its Vicon data (mm)
+    noise_unit: str = "mm"
 
 
 @dataclass
