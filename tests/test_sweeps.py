@@ -77,7 +77,7 @@ def test_basic_sweep_runs_every_job_in_its_own_directory(basic_sweep):
     for job in jobs:
         overrides = dict(line.split("=", 1) for line in job_overrides(job))
         combos.add((overrides["model.hidden_size"], overrides["seed"]))
-        assert f"model.hidden_size={overrides['model.hidden_size']}" in job.name  # hydra.sweep.subdir
+        assert job.name.isdigit()  # hydra.sweep.subdir: jobs are named by number
         results = json.loads((job / "results.json").read_text())
         assert np.isfinite(results["val_error_mean"]) and np.isfinite(results["test_error_mean"])
         assert results["finished"] is True and (job / "checkpoints" / "estimator.pt").is_file()

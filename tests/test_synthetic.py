@@ -365,3 +365,19 @@ def test_default_cache_dir_follows_phase_rl_cache(tmp_path, monkeypatch, small):
     assert ds.cache_path(cfg).parent == tmp_path / "env-cache"
     _same_data(ds.load_dataset(cfg), small)
     assert ds.cache_path(cfg).is_file()
+
+
+def test_adding_groups_keeps_the_split_of_the_existing_groups():
+    """A larger training set (data=synthetic_large) never moves a default validation trial."""
+    from phase_rl.data.config import SplitConfig, SyntheticConfig
+    from phase_rl.data.dataset import split_dataset
+    from phase_rl.data.synthetic import generate
+
+    small = generate(SyntheticConfig(groups=3, participants=2, trials=3, duration_s=[20.0, 21.0]))
+    large = generate(SyntheticConfig(groups=5, participants=2, trials=3, duration_s=[20.0, 21.0]))
+    small_split = split_dataset(small, SplitConfig(train_groups=[1, 2], test_groups=[3]))
+    large_split = split_dataset(large, SplitConfig(train_groups=[1, 2, 4, 5], test_groups=[3]))
+    for name in ("train", "val", "test"):
+        kept = [t.name for t in large_split[name] if t.group in (1, 2, 3)]
+        assert kept == [t.name for t in small_split[name]]
+    assert any(t.group in (4, 5) for t in large_split["val"])

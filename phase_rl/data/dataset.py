@@ -228,12 +228,14 @@ def _sort_key(t: Trajectory) -> tuple:
 def split_dataset(trajectories: Sequence[Trajectory], split: SplitConfig | Any) -> dict[str, list[Trajectory]]:
     """``{"train", "val", "test"}`` lists.
 
-    Trajectories of ``split.train_groups`` are shuffled (by trajectory, ``split.seed``, in a
-    canonical order so that the input order does not matter) and ``round(val_fraction * n)``
-    of them (at least 1 and at most n - 1 when ``0 < val_fraction`` and n >= 2) go to val,
-    the rest to train. ``split.test_groups`` and every trajectory with ``group=None`` (real
-    recordings) go to test. Trajectories of other groups are left out. Each list keeps the
-    input order.
+    Within each group of ``split.train_groups`` the trajectories are shuffled (by trajectory,
+    seeded by ``split.seed`` and the group, in a canonical order so that the input order does
+    not matter) and ``round(val_fraction * n)`` of them (at least 1 and at most n - 1 when
+    ``0 < val_fraction`` and n >= 2) go to val, the rest to train. Splitting group by group
+    keeps a group's split unchanged when other groups are added (a larger training set never
+    leaks a validation trajectory of the default one). ``split.test_groups`` and every
+    trajectory with ``group=None`` (real recordings) go to test. Trajectories of other groups
+    are left out. Each list keeps the input order.
     """
     cfg = _to_dataclass(split, SplitConfig, "data.split")
     train_groups, test_groups = set(cfg.train_groups), set(cfg.test_groups)
@@ -244,13 +246,15 @@ def split_dataset(trajectories: Sequence[Trajectory], split: SplitConfig | Any) 
         raise PhaseRLError(f"data.split.val_fraction: must be in [0, 1), got {cfg.val_fraction}")
     pool = [i for i, t in enumerate(trajectories) if t.group is not None and t.group in train_groups]
     test = [i for i, t in enumerate(trajectories) if t.group is None or t.group in test_groups]
-    pool_sorted = sorted(pool, key=lambda i: _sort_key(trajectories[i]))
-    n = len(pool_sorted)
-    n_val = int(round(cfg.val_fraction * n))
-    if cfg.val_fraction > 0 and n >= 2:
-        n_val = min(max(n_val, 1), n - 1)
-    order = np.random.default_rng(cfg.seed).permutation(n)
-    val = {pool_sorted[i] for i in order[:n_val]}
+    val: set[int] = set()
+    for group in sorted({trajectories[i].group for i in pool}):
+        members = sorted((i for i in pool if trajectories[i].group == group), key=lambda i: _sort_key(trajectories[i]))
+        n = len(members)
+        n_val = int(round(cfg.val_fraction * n))
+        if cfg.val_fraction > 0 and n >= 2:
+            n_val = min(max(n_val, 1), n - 1)
+        order = np.random.default_rng([cfg.seed, int(group)]).permutation(n)
+        val.update(members[i] for i in order[:n_val])
     return {
         "train": [trajectories[i] for i in pool if i not in val],
         "val": [trajectories[i] for i in pool if i in val],

@@ -12,8 +12,8 @@ Two scalings (``FeatureConfig.scale``):
 * ``"adaptive"`` — phase_rl's default, causal adaptive calibration on top of the buffer's:
   a running centre (two cascaded exponential averages, time constant ``time_constant_s``,
   so little of the oscillation leaks into it), a running principal axis (exponential
-  covariance, one power-iteration step per sample, oriented by the labels' PC1 sign
-  convention in the lab frame), and running RMS amplitudes of position and of velocity.
+  covariance, one power-iteration step per sample, oriented as :func:`orient_running_axis`
+  says), and running RMS amplitudes of position and of velocity.
   Position and velocity are expressed in the running frame (axis on +x) and divided by
   their amplitudes, like a phase portrait. This makes the features invariant to a
   person's amplitude and frequency, and removes centre drift and the centre and axis
@@ -95,6 +95,19 @@ class FeatureState:
             setattr(self, f.name, torch.where(m, new, old))
 
 
+def orient_running_axis(axis: torch.Tensor, frame: torch.Tensor) -> torch.Tensor:
+    """Sign of the running axis ``[..., 3]`` (calibrated frame).
+
+    Within 60 degrees of the calibration's axis (+x) it keeps that hemisphere: the calibration
+    already applied the labels' PC1 sign convention, and re-applying it to a slightly
+    different axis would flip it back and forth when two lab components are nearly equal.
+    Farther away (a short buffer that saw the wrong direction), the calibration says nothing
+    about the sign and the labels' lab-frame convention decides.
+    """
+    by_calibration = axis * torch.where(axis[..., :1] < 0, -1.0, 1.0).to(axis.dtype)
+    return torch.where(axis[..., :1].abs() >= 0.5, by_calibration, orient_like_labels(axis, frame))
+
+
 def feature_step(
     state: FeatureState, position: torch.Tensor, rate: float, config: FeatureConfig
 ) -> tuple[torch.Tensor, torch.Tensor, FeatureState]:
@@ -138,7 +151,7 @@ def feature_step(
             outer = offset.unsqueeze(-1) * offset.unsqueeze(-2)
             covariance = state.covariance + seen_w.unsqueeze(-1) * (outer - state.covariance)
             axis = (covariance @ state.axis.unsqueeze(-1)).squeeze(-1)
-            axis = orient_like_labels(axis / axis.norm(dim=-1, keepdim=True), state.frame)
+            axis = orient_running_axis(axis / axis.norm(dim=-1, keepdim=True), state.frame)
             new_state.covariance, new_state.axis = covariance, axis
             to_running = rotation_onto_x(axis)
             offset = (to_running @ offset.unsqueeze(-1)).squeeze(-1)

@@ -154,7 +154,10 @@ def train_dqn(cfg: DictConfig, run: Run) -> Path:
     logger = _logger(dcfg.logger, run)
     validation_env = None
     if dcfg.eval_every_frames:
-        validation_env = make_env(cfg, batch_size=[dcfg.eval_trials], device=cfg.device, seed=dcfg.eval_seed)
+        # validation episodes last eval_duration_s whatever env.episode_length_s training uses
+        val_cfg = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
+        val_cfg.env.episode_length_s = float(dcfg.eval_duration_s)
+        validation_env = make_env(val_cfg, batch_size=[dcfg.eval_trials], device=cfg.device, seed=dcfg.eval_seed)
     best = {"r": -math.inf, "frames": 0, "state_dict": None}
     next_eval = dcfg.eval_every_frames
 
