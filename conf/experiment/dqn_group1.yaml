@@ -1,7 +1,8 @@
 # @package _global_
 # Train the DQN agent of group 1 and evaluate it against the baselines (true phases).
-# Reproduces the shipped phase_rl/checkpoints/dqn_group1.pt (run from the repository root):
-#   python -m phase_rl.train +experiment=dqn_group1
+# The shipped phase_rl/checkpoints/dqn_group1.pt is this run (from the repository root):
+#   python -m phase_rl.train +experiment=dqn_group1 trainer.dqn.checkpoint=phase_rl/checkpoints/dqn_group1.pt
+# (without that override the agent stays in the run directory: nothing shipped is overwritten)
 name: dqn_group1
 stages: [dqn, dqn_eval]
 defaults:
@@ -9,6 +10,5 @@ defaults:
 trainer:
   dqn:
     total_frames: 2880000  # 288k decisions = 960 episodes of 30 s
-    checkpoint: phase_rl/checkpoints/dqn_group1.pt
   dqn_eval:
     groups: [group1]
