@@ -15,7 +15,7 @@ from omegaconf.errors import ConfigKeyError, ValidationError
 import phase_rl.config  # noqa: F401
 from phase_rl.train import CONF_DIR
 
-SAMPLES = Path(__file__).resolve().parents[2] / "shared" / "samples"
+SAMPLES = Path(__file__).resolve().parent / "data"  # copies of ../shared/samples
 NEXUS = SAMPLES / "vicon_nexus_trajectories.csv"
 
 

@@ -234,6 +234,6 @@ def test_experiment_configs_compose():
     for name, group in (("dqn_group1", "group1"), ("dqn_group2", "group2")):
         cfg = composed(f"+experiment={name}")
         assert cfg.name == name and list(cfg.stages) == ["dqn", "dqn_eval"] and cfg.env.name == group
-        assert cfg.trainer.dqn.checkpoint == f"phase_rl/checkpoints/dqn_{group}.pt"
+        assert cfg.trainer.dqn.checkpoint is None  # training never overwrites the shipped agent by default
     cfg = composed("+experiment=dqn_eval")
     assert list(cfg.stages) == ["dqn_eval"] and list(cfg.trainer.dqn_eval.groups) == ["group1", "group2"]

@@ -25,10 +25,9 @@ from phase_rl.data.recordings import (
 from phase_rl.data.trajectory import Trajectory
 from phase_rl.errors import PhaseRLError, RecordingError
 
-SAMPLES = Path("/work/shared/samples")
+SAMPLES = Path(__file__).resolve().parent / "data"  # copies of the shared motion-capture samples
 NEXUS = SAMPLES / "vicon_nexus_trajectories.csv"
 OBJECTS = SAMPLES / "objects_export.csv"
-needs_samples = pytest.mark.skipif(not (NEXUS.exists() and OBJECTS.exists()), reason="sample recordings not available")
 
 MARKERS = ("SHO1", "HAN1", "HAN2")
 
@@ -122,7 +121,6 @@ def assert_error(exc_info, path: Path, *fragments: str) -> str:
 # --------------------------------------------------------------------------- sample files
 
 
-@needs_samples
 def test_nexus_sample_shape_rate_metres():
     traj = read_vicon_csv(NEXUS, "HAN1")
     assert isinstance(traj, Trajectory)
@@ -135,7 +133,6 @@ def test_nexus_sample_shape_rate_metres():
     assert list_markers(NEXUS) == ["SHO1", "HAN1", "HAN2"]
 
 
-@needs_samples
 def test_nexus_sample_han2_gap_is_nan_and_finite_around():
     traj = read_recording(NEXUS, marker="HAN2")
     gap = np.flatnonzero(~traj.valid)
@@ -147,7 +144,6 @@ def test_nexus_sample_han2_gap_is_nan_and_finite_around():
     assert read_recording(NEXUS, marker="HAN1").valid[gap].all()
 
 
-@needs_samples
 def test_nexus_sample_analog_section_not_read(tmp_path):
     traj = read_vicon_csv(NEXUS, "HAN2")
     assert len(traj) == 600  # the ANALOG rows (1000 Hz, 1 column) would add many more
@@ -157,7 +153,6 @@ def test_nexus_sample_analog_section_not_read(tmp_path):
     np.testing.assert_array_equal(read_vicon_csv(cut, "HAN2").positions, traj.positions)
 
 
-@needs_samples
 def test_objects_sample_right_hand_equals_nexus_han1():
     hand = read_objects_csv(OBJECTS, "right_hand")
     assert hand.positions.shape == (600, 3) and hand.rate == 100.0
@@ -168,7 +163,6 @@ def test_objects_sample_right_hand_equals_nexus_han1():
     assert list_markers(OBJECTS) == ["Global Angle belly:belly", "Global Angle right_hand:right_hand"]
 
 
-@needs_samples
 def test_objects_name_matching_full_colon_and_last_word():
     full = read_objects_csv(OBJECTS, "Global Angle right_hand:right_hand").positions
     for name in ("right_hand", "Global Angle right_hand:right_hand"):
@@ -178,7 +172,6 @@ def test_objects_name_matching_full_colon_and_last_word():
     assert_error(info, OBJECTS, "no object 'left_hand'", "Global Angle belly:belly", "Global Angle right_hand:right_hand")
 
 
-@needs_samples
 def test_sniffing_picks_the_right_reader_for_the_samples():
     assert read_recording(NEXUS, "HAN1").extra["format"] == "vicon"
     assert read_recording(OBJECTS, "right_hand").extra["format"] == "objects"

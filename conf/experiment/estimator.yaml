@@ -10,7 +10,7 @@ defaults:
   - override /data: synthetic_large
 trainer:
   supervised:
-    epochs: 8
+    epochs: 5
     batch_size: 256
     windows_per_epoch: 256000
     lr: 0.002

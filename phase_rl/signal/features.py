@@ -95,17 +95,24 @@ class FeatureState:
             setattr(self, f.name, torch.where(m, new, old))
 
 
-def orient_running_axis(axis: torch.Tensor, frame: torch.Tensor) -> torch.Tensor:
-    """Sign of the running axis ``[..., 3]`` (calibrated frame).
+SIGN_MARGIN = 0.1  # lab components closer than this are a tie: the running axis keeps its sign
 
-    Within 60 degrees of the calibration's axis (+x) it keeps that hemisphere: the calibration
-    already applied the labels' PC1 sign convention, and re-applying it to a slightly
-    different axis would flip it back and forth when two lab components are nearly equal.
-    Farther away (a short buffer that saw the wrong direction), the calibration says nothing
-    about the sign and the labels' lab-frame convention decides.
+
+def orient_running_axis(axis: torch.Tensor, frame: torch.Tensor) -> torch.Tensor:
+    """Sign of the running axis ``[..., 3]`` (calibrated frame), with hysteresis.
+
+    The labels' convention (largest lab-frame component positive) decides where it is
+    decisive: a short buffer that fitted the axis backwards is corrected once the running
+    axis is known. Where the two largest lab components are within ``SIGN_MARGIN`` the
+    convention is a coin toss, so the axis keeps the sign it has (the power iteration never
+    flips it), instead of flipping back and forth.
     """
-    by_calibration = axis * torch.where(axis[..., :1] < 0, -1.0, 1.0).to(axis.dtype)
-    return torch.where(axis[..., :1].abs() >= 0.5, by_calibration, orient_like_labels(axis, frame))
+    lab = (frame.transpose(-1, -2) @ axis.unsqueeze(-1)).squeeze(-1)
+    top = lab.abs().topk(2, dim=-1).values
+    decisive = (top[..., 0] - top[..., 1]) > SIGN_MARGIN
+    largest = lab.gather(-1, lab.abs().argmax(-1, keepdim=True))[..., 0]
+    flip = decisive & (largest < 0)
+    return torch.where(flip.unsqueeze(-1), -axis, axis)
 
 
 def feature_step(
