@@ -45,7 +45,7 @@ class StreamState:
     @classmethod
     def initial(cls, estimator: TrainedEstimator, n: int, device=None) -> "StreamState":
         cfg = estimator.config
-        device = device or next(estimator.parameters()).device
+        device = torch.device(device) if device is not None else next(estimator.parameters()).device
         lstm_shape = (cfg.num_layers, n, cfg.hidden_size)
         return cls(
             features=FeatureState.initial((n,), cfg.features, DTYPE, device),
@@ -205,6 +205,11 @@ class OnlinePhaseEstimator:
         return self.estimator.rate
 
     @property
+    def device(self) -> torch.device:
+        """Where the estimator's network (and so its state) lives; ``step`` moves samples there."""
+        return next(self.estimator.parameters()).device
+
+    @property
     def warmup(self) -> int:
         """Samples before the first phase: the calibration buffer, then a full window."""
         return self.calibration_samples + self.estimator.config.window
@@ -214,25 +219,25 @@ class OnlinePhaseEstimator:
         self.n = int(n)
         self._buffer: list[torch.Tensor] = []
         self._calibration: Calibration | None = None
-        self._state = StreamState.initial(self.estimator, self.n)
-        self.measured = torch.zeros(self.n, dtype=torch.bool)
+        self._state = StreamState.initial(self.estimator, self.n, self.device)
+        self.measured = torch.zeros(self.n, dtype=torch.bool, device=self.device)
 
     def step(self, positions) -> np.ndarray | torch.Tensor:
         """Phases ``[n]`` for the next sample ``positions [n, 3]`` (metres; NaN = occluded)."""
         as_numpy = not isinstance(positions, torch.Tensor)
-        sample = torch.as_tensor(np.asarray(positions) if as_numpy else positions, dtype=torch.float64)
+        sample = torch.as_tensor(np.asarray(positions) if as_numpy else positions, dtype=torch.float64, device=self.device)
         if sample.shape != (self.n, 3):
             raise PhaseRLError(f"step: positions must be [{self.n}, 3] (after reset({self.n})), got {list(sample.shape)}")
         if self._calibration is None:
             self._buffer.append(sample)
             if len(self._buffer) < self.calibration_samples:
-                phase = torch.full((self.n,), float("nan"), dtype=DTYPE)
-                return phase.numpy() if as_numpy else phase
+                phase = torch.full((self.n,), float("nan"), dtype=DTYPE, device=self.device)
+                return phase.cpu().numpy() if as_numpy else phase
             self._calibration = Calibration.fit(torch.stack(self._buffer, 1))
             self._state.features.frame = self._calibration.rotation.to(DTYPE)
             self._buffer = []
         phase, self.measured, self._state = estimator_step(self.estimator, self._state, self._calibration.apply(sample))
-        return phase.numpy() if as_numpy else phase
+        return phase.cpu().numpy() if as_numpy else phase
 
     def estimate(self, trajectory: Trajectory | np.ndarray, rate: float | None = None) -> np.ndarray:
         """Causal phases ``[T]`` of a whole trajectory (resampled to the model's rate and back).
@@ -251,9 +256,9 @@ class OnlinePhaseEstimator:
         resample = abs(rate - self.rate) > 1e-6 * self.rate
         model_positions = _resample(positions, rate, self.rate) if resample else positions
         phases, measured = estimate_offline(
-            self.estimator, torch.from_numpy(model_positions).unsqueeze(0), self.calibration_samples
+            self.estimator, torch.from_numpy(model_positions).unsqueeze(0).to(self.device), self.calibration_samples
         )
-        phases, measured = phases[0].double().numpy(), measured[0].numpy()
+        phases, measured = phases[0].double().cpu().numpy(), measured[0].cpu().numpy()
         if resample:
             # map back on the input's time axis: interpolate (cos, sin), not the wrapped angle
             cos_sin = _resample(np.stack([np.cos(phases), np.sin(phases)], -1), self.rate, rate)

@@ -25,7 +25,7 @@ from phase_rl.trainers.controllers import (
     baseline_env_config,
     baseline_policy,
 )
-from phase_rl.trainers.dqn import decision_transitions, train_dqn
+from phase_rl.trainers.dqn import decision_transitions, make_collector, train_dqn, worker_seeds
 from phase_rl.trainers.dqn_eval import group_env_config, rollout, time_averaged_r
 
 torch.set_num_threads(1)
@@ -129,6 +129,73 @@ def test_frames_per_batch_must_hold_whole_decisions(tmp_path):
     cfg = composed(*TINY, "trainer.dqn.frames_per_batch=1650")
     with pytest.raises(PhaseRLError, match="trainer.dqn.frames_per_batch"):
         train_dqn(cfg, Run(dir=tmp_path))
+
+
+# ---------------------------------------------------------------------- multi-process collection
+def test_worker_seeds_are_distinct_and_deterministic():
+    assert worker_seeds(7, 1) == [7]  # one process: the single-process run is unchanged
+    seeds = worker_seeds(7, 4)
+    assert seeds == worker_seeds(7, 4) and len(set(seeds)) == 4 and 7 not in seeds
+    assert not set(seeds) & set(worker_seeds(8, 4))
+
+
+def test_worker_env_constructor_is_picklable_and_seeded():
+    import functools
+    import pickle
+
+    from phase_rl.envs.kuramoto import make_worker_env
+
+    cfg = composed()
+    plain = OmegaConf.to_container(cfg, resolve=True)
+    fns = [pickle.loads(pickle.dumps(functools.partial(make_worker_env, plain, 2, "cpu", s)))
+           for s in worker_seeds(cfg.seed, 2)]
+    first = [fn().reset()["phase"] for fn in fns]
+    assert first[0].shape == (2, 8) and not torch.equal(first[0], first[1])
+    assert torch.equal(fns[0]().reset()["phase"], first[0])  # deterministic
+
+
+def test_multi_process_collection_gives_whole_batches_and_syncs_the_policy():
+    cfg = composed(*TINY, "trainer.dqn.num_envs=4", "trainer.dqn.frames_per_batch=400", "trainer.dqn.total_frames=800",
+                   "trainer.dqn.init_random_frames=0", "trainer.dqn.num_collectors=2", "trainer.dqn.collector_threads=1")
+    from tensordict.nn import TensorDictSequential
+    from torchrl.data import Categorical
+    from torchrl.modules import EGreedyModule
+
+    env = make_env(cfg, batch_size=[4])
+    actor = make_qvalue_actor(11, [8], spec=Categorical(11))
+    greedy = EGreedyModule(Categorical(11), eps_init=0.0, eps_end=0.0)
+    collector = make_collector(cfg, env, TensorDictSequential(actor, greedy), torch.device("cpu"))
+    try:
+        for data in collector:
+            assert data.shape == (4, 100)  # workers concatenated on the env dimension
+            assert not torch.equal(data["phase"][:2, 0], data["phase"][2:, 0])  # seeded differently
+            with torch.no_grad():  # the workers act with the main process's current weights
+                expected = actor(data.select("observation").clone())["action_value"]
+                torch.testing.assert_close(data["action_value"], expected)
+                for p in actor.parameters():
+                    p.add_(1.0)
+            collector.update_policy_weights_()
+    finally:
+        collector.shutdown()
+
+
+def test_multi_process_training_has_the_frames_and_updates_of_one_process(tmp_path):
+    budget = ["trainer.dqn.eval_every_frames=0", "trainer.dqn.logger=", "trainer.dqn.num_envs=4",
+              "trainer.dqn.frames_per_batch=400", "trainer.dqn.total_frames=1200", "trainer.dqn.init_random_frames=400"]
+    stats = {}
+    for n in (1, 2):
+        run = Run(dir=tmp_path / str(n))
+        train_dqn(composed(*TINY, *budget, f"trainer.dqn.num_collectors={n}", "trainer.dqn.collector_threads=1"), run)
+        stats[n] = run.results["dqn"]["group1"]
+    for key in ("frames", "decisions", "updates"):
+        assert stats[1][key] == stats[2][key], key
+    assert stats[2]["num_collectors"] == 2 and 0.0 < stats[2]["final_train_r_mean"] <= 1.0
+
+
+def test_num_collectors_must_divide_num_envs(tmp_path):
+    for n in (0, 3):
+        with pytest.raises(PhaseRLError, match="trainer.dqn.num_collectors"):
+            train_dqn(composed(*TINY, f"trainer.dqn.num_collectors={n}"), Run(dir=tmp_path))
 
 
 # ---------------------------------------------------------------------- checkpoints

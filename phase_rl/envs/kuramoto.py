@@ -299,6 +299,23 @@ class KuramotoEnv(EnvBase):
 
 
 # ---------------------------------------------------------------------- factory
+def resolve_device(device: Any, key: str = "device") -> torch.device:
+    """``device`` as a ``torch.device``; a one-line PhaseRLError naming ``key`` if it is not one
+    this machine has (a malformed string, or ``cuda`` without CUDA)."""
+    try:
+        dev = torch.device(device if isinstance(device, torch.device) else str(device))
+    except (RuntimeError, TypeError, ValueError):
+        raise PhaseRLError(f"{key}: {device!r} is not a torch device; use 'cpu' or 'cuda' (or 'cuda:N')") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise PhaseRLError(f"{key}: {device!r} asked for, but CUDA is not available on this machine; use 'cpu'")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise PhaseRLError(f"{key}: {device!r}, but this machine has {torch.cuda.device_count()} CUDA device(s)")
+    elif dev.type != "cpu":
+        raise PhaseRLError(f"{key}: {device!r} is not supported; use 'cpu' or 'cuda' (or 'cuda:N')")
+    return dev
+
+
 def observation_transforms(cfg: DictConfig) -> list:
     """The transforms between the env and the agent, in order.
 
@@ -325,16 +342,36 @@ def make_env(
     *,
     seed: int | None = None,
 ):
-    """``KuramotoEnv`` from ``cfg.env`` (via hydra instantiate) + ``observation_transforms(cfg)``."""
+    """``KuramotoEnv`` from ``cfg.env`` (via hydra instantiate) + ``observation_transforms(cfg)``.
+
+    Everything is created on ``device`` (the env's state, specs and RNG; the transforms
+    create their state on the device of the tensordicts they see). An invalid ``device``
+    raises a one-line PhaseRLError naming ``device``.
+    """
     from hydra.errors import InstantiationException
     from hydra.utils import instantiate
     from torchrl.envs import Compose, TransformedEnv
 
     batch_size = [batch_size] if isinstance(batch_size, int) else list(batch_size)
+    device = resolve_device(device)
     try:
-        base = instantiate(cfg.env, batch_size=batch_size, device=device, seed=seed if seed is not None else cfg.seed)
+        base = instantiate(cfg.env, batch_size=batch_size, device=str(device), seed=seed if seed is not None else cfg.seed)
     except InstantiationException as error:
         if isinstance(error.__cause__, PhaseRLError):
             raise error.__cause__ from None
         raise
     return TransformedEnv(base, Compose(*observation_transforms(cfg)))
+
+
+def make_worker_env(cfg: dict, batch_size: int, device: str, seed: int):
+    """``make_env`` for one worker of a multi-process collector (picklable: a top-level
+    function, used through ``functools.partial`` over a plain config dict).
+
+    ``cfg`` is ``OmegaConf.to_container(cfg, resolve=True)``; ``seed`` the worker's seed: it
+    seeds the env, the transforms' noise (``cfg.seed``) and the worker's global torch RNG
+    (the exploration of the ε-greedy policy).
+    """
+    torch.manual_seed(int(seed))
+    worker_cfg = OmegaConf.create(cfg)
+    worker_cfg.seed = int(seed)
+    return make_env(worker_cfg, batch_size=[int(batch_size)], device=device, seed=int(seed))

@@ -47,6 +47,10 @@ class DQNConfig:
     total_frames: int = 2_880_000
     frames_per_batch: int = 3200  # 32 envs x 100 samples (1 s) per collection
     num_envs: int = 32
+    # 1: the single-process Collector over one batched env of num_envs; N > 1: N worker
+    # processes (Collector(num_collectors=N, sync=True)), each a batched env of num_envs / N
+    num_collectors: int = 1
+    collector_threads: int | None = None  # N > 1: torch threads of the main process (None: cores - N); workers: 1
     buffer_size: int = 100_000  # decision transitions
     batch_size: int = 128
     replay_ratio: float = 8.0  # sampled transitions per new decision transition

@@ -19,6 +19,7 @@ with the best validation ⟨r⟩ is the one saved.
 from __future__ import annotations
 
 import copy
+import functools
 import logging
 import math
 import time
@@ -30,12 +31,13 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictSequential
 from torchrl.collectors import Collector
-from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
+from torchrl.data import Categorical, LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
 from torchrl.modules import EGreedyModule
 from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate
 from torchrl.record.loggers import get_logger
 
 from phase_rl.envs import make_env
+from phase_rl.envs.kuramoto import make_worker_env, resolve_device
 from phase_rl.errors import PhaseRLError
 from phase_rl.modules.qnet import make_qvalue_actor, save_agent
 from phase_rl.run import Run
@@ -96,11 +98,49 @@ def _logger(kind: str, run: Run):
     return get_logger(kind, logger_name=str(run.path("logs")), experiment_name="dqn")
 
 
+def worker_seeds(seed: int, num_collectors: int) -> list[int]:
+    """The env seed of each collector worker: ``seed`` for one process (the single-process
+    run is unchanged), else ``seed + 1_000_003 * (i + 1)`` (distinct, deterministic)."""
+    if num_collectors == 1:
+        return [int(seed)]
+    return [int(seed) + 1_000_003 * (i + 1) for i in range(num_collectors)]
+
+
+def make_collector(cfg: DictConfig, env, policy, device: torch.device) -> Collector:
+    """The collector of ``trainer.dqn``: one process over ``env`` (``num_collectors = 1``) or
+    ``num_collectors`` worker processes, each with its own batched env of num_envs / N envs
+    seeded by ``worker_seeds``; batches [num_envs, T] either way (workers concatenated on
+    the env dimension), ``frames_per_batch`` frames in all per batch."""
+    dcfg = cfg.trainer.dqn
+    common = dict(
+        frames_per_batch=dcfg.frames_per_batch,
+        total_frames=dcfg.total_frames,
+        init_random_frames=dcfg.init_random_frames,
+        device=device,
+        auto_register_policy_transforms=False,  # the policy is memoryless: no InitTracker needed
+    )
+    n = int(dcfg.num_collectors)
+    if n == 1:
+        return Collector(env, policy, **common)
+    # picklable env constructors: a top-level function over a plain dict (no DictConfig, no lambda)
+    plain = OmegaConf.to_container(cfg, resolve=True)
+    fns = [functools.partial(make_worker_env, plain, dcfg.num_envs // n, str(device), s)
+           for s in worker_seeds(cfg.seed, n)]
+    return Collector(fns, policy, num_collectors=n, sync=True, cat_results=0,
+                     num_threads=int(dcfg.collector_threads) if dcfg.collector_threads else None, **common)
+
+
 def train_dqn(cfg: DictConfig, run: Run) -> Path:
     """Train a DQN agent on ``cfg.env``; writes ``dqn/agent.pt`` (and ``trainer.dqn.checkpoint``)."""
     dcfg = cfg.trainer.dqn
+    device = resolve_device(cfg.device)
+    num_collectors = int(dcfg.num_collectors)
+    if num_collectors < 1 or dcfg.num_envs % num_collectors:
+        raise PhaseRLError(
+            f"trainer.dqn.num_collectors: {dcfg.num_collectors} must be >= 1 and divide num_envs ({dcfg.num_envs})"
+        )
     torch.manual_seed(cfg.seed)
-    env = make_env(cfg, batch_size=[dcfg.num_envs], device=cfg.device, seed=cfg.seed)
+    env = make_env(cfg, batch_size=[dcfg.num_envs], device=device, seed=cfg.seed)
     base = env.base_env
     k = base.samples_per_decision
     if dcfg.frames_per_batch % dcfg.num_envs or (dcfg.frames_per_batch // dcfg.num_envs) % k:
@@ -114,13 +154,16 @@ def train_dqn(cfg: DictConfig, run: Run) -> Path:
     updates_per_batch = max(1, round(dcfg.replay_ratio * decisions_per_batch / dcfg.batch_size))
 
     # --- modules: greedy actor, exploration, loss, target updater, optimiser
-    actor = make_qvalue_actor(len(base.action_values), dcfg.hidden_sizes)
+    # (all on ``device``: the actor, the exploration's eps buffers, the loss and its target net)
+    n_actions = len(base.action_values)
+    actor = make_qvalue_actor(n_actions, dcfg.hidden_sizes, spec=Categorical(n_actions, device=device)).to(device)
     greedy = EGreedyModule(
-        env.action_spec,
+        # unbatched with several workers: their envs hold num_envs / N envs, not num_envs
+        env.action_spec if num_collectors == 1 else Categorical(n_actions, device=device),
         eps_init=float(dcfg.eps_init),
         eps_end=float(dcfg.eps_end),
         annealing_num_steps=dcfg.annealing_frames,
-    )
+    ).to(device)
     policy = TensorDictSequential(actor, greedy)
     loss_module = DQNLoss(
         actor,
@@ -130,6 +173,7 @@ def train_dqn(cfg: DictConfig, run: Run) -> Path:
         action_space="categorical",
     )
     loss_module.make_value_estimator(gamma=dcfg.gamma)
+    loss_module.to(device)
     if dcfg.target_update == "soft":
         target_updater = SoftUpdate(loss_module, tau=dcfg.tau)
     else:
@@ -137,17 +181,9 @@ def train_dqn(cfg: DictConfig, run: Run) -> Path:
     optimizer = torch.optim.Adam(loss_module.parameters(), lr=dcfg.lr)
 
     # --- data: collector over the batched env, replay buffer of decision transitions
-    collector = Collector(
-        env,
-        policy,
-        frames_per_batch=dcfg.frames_per_batch,
-        total_frames=dcfg.total_frames,
-        init_random_frames=dcfg.init_random_frames,
-        device=cfg.device,
-        auto_register_policy_transforms=False,  # the policy is memoryless: no InitTracker needed
-    )
+    collector = make_collector(cfg, env, policy, device)
     replay_buffer = TensorDictReplayBuffer(
-        storage=LazyTensorStorage(dcfg.buffer_size, device=cfg.device),
+        storage=LazyTensorStorage(dcfg.buffer_size, device=device),
         sampler=RandomSampler(),
         batch_size=dcfg.batch_size,
     )
@@ -157,7 +193,7 @@ def train_dqn(cfg: DictConfig, run: Run) -> Path:
         # validation episodes last eval_duration_s whatever env.episode_length_s training uses
         val_cfg = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
         val_cfg.env.episode_length_s = float(dcfg.eval_duration_s)
-        validation_env = make_env(val_cfg, batch_size=[dcfg.eval_trials], device=cfg.device, seed=dcfg.eval_seed)
+        validation_env = make_env(val_cfg, batch_size=[dcfg.eval_trials], device=device, seed=dcfg.eval_seed)
     best = {"r": -math.inf, "frames": 0, "state_dict": None}
     next_eval = dcfg.eval_every_frames
 
@@ -167,6 +203,8 @@ def train_dqn(cfg: DictConfig, run: Run) -> Path:
     progress = tqdm.tqdm(total=dcfg.total_frames, disable=not cfg.progress, desc=f"dqn {base.name}", unit="frame")
     r_recent = float("nan")
     for i, data in enumerate(collector):
+        if data.batch_dims != 2:  # [workers, envs per worker, T] if a backend stacks the workers
+            data = data.reshape(-1, data.shape[-1])
         frames += data.numel()
         progress.update(data.numel())
         transitions = decision_transitions(data, k)
@@ -232,6 +270,7 @@ def train_dqn(cfg: DictConfig, run: Run) -> Path:
                     "frames": frames,
                     "decisions": frames // k,
                     "updates": updates,
+                    "num_collectors": num_collectors,
                     "train_seconds": round(seconds, 2),
                     "final_train_r_mean": r_recent if math.isfinite(r_recent) else None,
                     "validation_r_mean": extra["validation_r_mean"],

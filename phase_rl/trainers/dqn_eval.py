@@ -15,10 +15,12 @@ from pathlib import Path
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
+from torchrl.data import Categorical
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from phase_rl.envs import make_env
+from phase_rl.envs.kuramoto import resolve_device
 from phase_rl.errors import PhaseRLError
 from phase_rl.modules.qnet import load_agent, shipped_checkpoint
 from phase_rl.run import Run
@@ -98,13 +100,15 @@ def checkpoint_for(cfg: DictConfig, run: Run, group: str) -> Path:
 
 def evaluate_agents(cfg: DictConfig, run: Run) -> dict:
     ecfg = cfg.trainer.dqn_eval
+    device = resolve_device(cfg.device)
     results: dict = {}
     curves: dict = {}
     for group in ecfg.groups:
         env_cfg = OmegaConf.create(OmegaConf.to_container(group_env_config(cfg, group), resolve=True))
         env_cfg.episode_length_s = float(ecfg.duration_s)
         path = checkpoint_for(cfg, run, group)
-        actor = load_agent(path, actions=env_cfg.actions)
+        actor = load_agent(path, actions=env_cfg.actions, spec=Categorical(len(env_cfg.actions), device=device))
+        actor = actor.to(device)  # checkpoints hold CPU weights
         entries = {"dqn": (_with_env(cfg, env_cfg), actor, False)}
         for name in ecfg.baselines:
             variant = baseline_env_config(env_cfg, name)
@@ -114,10 +118,10 @@ def evaluate_agents(cfg: DictConfig, run: Run) -> dict:
         group_results = {"checkpoint": str(path), "baselines": {}}
         curves[group] = {}
         for name, (run_cfg, policy, others_only) in entries.items():
-            env = make_env(run_cfg, batch_size=[ecfg.trials], device=cfg.device, seed=ecfg.seed)
+            env = make_env(run_cfg, batch_size=[ecfg.trials], device=device, seed=ecfg.seed)
             base = env.base_env
             trajectory = rollout(env, policy, ecfg.duration_s, ecfg.seed)
-            per_trial = time_averaged_r(trajectory, others_only=others_only, controlled=base.controlled)
+            per_trial = time_averaged_r(trajectory, others_only=others_only, controlled=base.controlled).cpu()
             summary = set_summary(per_trial)
             entry = {"r_mean": summary["mean"], "r_std": summary["std"], "r_trials": per_trial.tolist()}
             if name == "dqn":
@@ -128,7 +132,7 @@ def evaluate_agents(cfg: DictConfig, run: Run) -> dict:
             r_t = order_parameter(phase[..., base.others]) if others_only else trajectory["next", "r"][..., 0]
             a = base.controlled
             rate = wrap(phase[..., a] - trajectory["phase"][..., a]) / base.dt  # dθ_a/dt, coupling included
-            curves[group][name] = {"r": r_t[0].numpy(), "omega_a": None if others_only else rate[0].numpy()}
+            curves[group][name] = {"r": r_t[0].cpu().numpy(), "omega_a": None if others_only else rate[0].cpu().numpy()}
             log.info("dqn_eval %s %s: <r> = %.4f ± %.4f", group, name, summary["mean"], summary["std"])
         results[group] = group_results
     run.record({"groups": results, "dqn_eval": {"trials": ecfg.trials, "duration_s": ecfg.duration_s,

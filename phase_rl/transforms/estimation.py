@@ -73,10 +73,19 @@ class MotionSynthesis(_PerSampleTransform):
         self.register_buffer("alpha", torch.as_tensor(alpha, dtype=torch.float32))
         self.register_buffer("beta", torch.as_tensor(beta, dtype=torch.float32))
         self.noise_m = float(noise_m)
+        self.seed = int(seed)
         self.generator = torch.Generator().manual_seed(seed)
+
+    def _generator_on(self, device: torch.device) -> torch.Generator:
+        # the noise is drawn on the phases' device: a generator there, seeded ``seed`` (on CPU
+        # the draws are the ones of the CPU generator made in __init__, bit for bit)
+        if self.generator.device != device:
+            self.generator = torch.Generator(device=device).manual_seed(self.seed)
+        return self.generator
 
     def advance(self, tensordict: TensorDictBase, rows: torch.Tensor | None) -> TensorDictBase:
         phase = tensordict.get(self.in_keys[0])
+        self._generator_on(phase.device)
         tensordict.set(self.out_keys[0], motion_from_phase(phase.float(), self.alpha, self.beta, self.noise_m, self.generator))
         return tensordict
 
@@ -101,13 +110,15 @@ class CalibrationBuffer(_PerSampleTransform):
         self.buffer = self.count = self.calibration = None
 
     def reset_state(self, mask: torch.Tensor, tensordict: TensorDictBase) -> None:
-        shape = tensordict.get(self.in_keys[0]).shape
-        if self.buffer is None or self.buffer.shape[:-2] != shape[:-1]:
-            self.buffer = torch.full((*shape[:-1], self.samples, 3), float("nan"), dtype=torch.float64)
-            self.count = torch.zeros(shape[:-1], dtype=torch.long)
-            eye = torch.eye(3, dtype=torch.float64).expand(*shape[:-1], 3, 3)
-            self.calibration = Calibration(torch.zeros(*shape[:-1], 3, dtype=torch.float64), eye.clone(),
-                                           torch.zeros(shape[:-1], dtype=torch.float64))
+        position = tensordict.get(self.in_keys[0])
+        shape, dev = position.shape, position.device  # the state lives on the td's device
+        if self.buffer is None or self.buffer.shape[:-2] != shape[:-1] or self.buffer.device != dev:
+            self.buffer = torch.full((*shape[:-1], self.samples, 3), float("nan"), dtype=torch.float64, device=dev)
+            self.count = torch.zeros(shape[:-1], dtype=torch.long, device=dev)
+            eye = torch.eye(3, dtype=torch.float64, device=dev).expand(*shape[:-1], 3, 3)
+            self.calibration = Calibration(torch.zeros(*shape[:-1], 3, dtype=torch.float64, device=dev), eye.clone(),
+                                           torch.zeros(shape[:-1], dtype=torch.float64, device=dev))
+        mask = mask.to(dev)
         self.count[mask] = 0
         self.buffer[mask] = float("nan")
 
@@ -158,10 +169,13 @@ class PhaseEstimator(_PerSampleTransform):
         self.state: StreamState | None = None
 
     def reset_state(self, mask: torch.Tensor, tensordict: TensorDictBase) -> None:
-        shape = tensordict.get(self.in_keys[0]).shape[:-1]
-        if self.state is None or self.state.run.numel() != shape.numel():
-            self.state = StreamState.initial(self.estimator, shape.numel())
-        rows = mask.unsqueeze(-1).expand(shape).reshape(-1)
+        calibrated = tensordict.get(self.in_keys[0])
+        shape, dev = calibrated.shape[:-1], calibrated.device
+        if next(self.estimator.parameters()).device != dev:
+            self.estimator.to(dev)  # the network runs where the td is (cfg.device loads it there already)
+        if self.state is None or self.state.run.numel() != shape.numel() or self.state.run.device != dev:
+            self.state = StreamState.initial(self.estimator, shape.numel(), dev)
+        rows = mask.to(dev).unsqueeze(-1).expand(shape).reshape(-1)
         self.state.reset_where(rows, self.estimator)
 
     def advance(self, tensordict: TensorDictBase, rows: torch.Tensor | None) -> TensorDictBase:
@@ -213,7 +227,10 @@ def estimation_transforms(cfg: DictConfig) -> list[Transform]:
     if motion.noise_unit not in NOISE_UNITS:
         raise PhaseRLError(f"transforms.motion.noise_unit: {motion.noise_unit!r}, expected one of {list(NOISE_UNITS)}")
     alpha, beta = reference_parameters(reference_trajectory(cfg))
-    estimator = TrainedEstimator.load(cfg.transforms.checkpoint, cfg.device)
+    from phase_rl.envs.kuramoto import resolve_device
+
+    # loaded on cfg.device; PhaseEstimator moves it to the td's device if make_env used another
+    estimator = TrainedEstimator.load(cfg.transforms.checkpoint, resolve_device(cfg.device))
     return [
         MotionSynthesis(alpha, beta, motion.noise * NOISE_UNITS[motion.noise_unit], seed=cfg.seed),
         CalibrationBuffer(cfg.transforms.calibration_samples),
