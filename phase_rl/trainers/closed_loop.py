@@ -130,8 +130,12 @@ def plot_closed_loop(rollouts: dict, group: str, controlled: int, dt: float, pat
     ax.legend(fontsize=8)
     ax = fig.add_subplot(2, 2, 4, projection="3d")
     seconds = int(5 / dt)
-    for i, position in enumerate(estimated["position"][0, :seconds].unbind(1)):
+    motion = estimated["position"][0, :seconds]
+    for i, position in enumerate(motion.unbind(1)):
         ax.plot(*position.T.numpy(), lw=0.6, color=f"C{i % 10}")
+    centre, span = motion.reshape(-1, 3).mean(0), (motion.reshape(-1, 3).amax(0) - motion.reshape(-1, 3).amin(0)).max() / 2
+    ax.set(xlim=(centre[0] - span, centre[0] + span), ylim=(centre[1] - span, centre[1] + span),
+           zlim=(centre[2] - span, centre[2] + span))  # equal scales: the motion is nearly a line
     ax.set(title="synthetic 3-D motion (5 s)", xlabel="x (m)", ylabel="y (m)", zlabel="z (m)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
