@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import sys
+from typing import Callable
+
 
 class PhaseRLError(Exception):
     """A bad input (file, marker, config value, checkpoint) that the user can fix.
@@ -17,3 +20,14 @@ class RecordingError(PhaseRLError):
 
 class CheckpointError(PhaseRLError):
     """A checkpoint that is missing, of another version, or of another shape."""
+
+
+def run_command(command: Callable[[list[str]], str], argv: list[str] | None = None) -> int:
+    """Run a ``key=value`` command: print its one-line summary and return 0, or print one
+    ``error: ...`` line on stderr and return 2 for a user's mistake."""
+    try:
+        print(command(sys.argv[1:] if argv is None else argv))
+    except PhaseRLError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    return 0

@@ -19,7 +19,7 @@ import numpy as np
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from phase_rl.errors import PhaseRLError
+from phase_rl.errors import PhaseRLError, run_command
 from phase_rl.run import atomic_write_text
 
 
@@ -87,12 +87,7 @@ def estimate_file(cfg: EstimateConfig) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    try:
-        print(estimate_file(parse(sys.argv[1:] if argv is None else argv)))
-    except PhaseRLError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
-    return 0
+    return run_command(lambda args: estimate_file(parse(args)), argv)
 
 
 if __name__ == "__main__":

@@ -39,7 +39,7 @@ from typing import Any
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from phase_rl.errors import PhaseRLError
+from phase_rl.errors import PhaseRLError, run_command
 from phase_rl.run import atomic_write_text
 
 USAGE = "usage: python -m phase_rl.report DIR [metrics=a,b] [metric=NAME] [x=KEY] [plot=false]"
@@ -375,12 +375,7 @@ def report(cfg: ReportConfig) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    try:
-        print(report(parse(sys.argv[1:] if argv is None else argv)))
-    except PhaseRLError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
-    return 0
+    return run_command(lambda args: report(parse(args)), argv)
 
 
 if __name__ == "__main__":

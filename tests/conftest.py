@@ -1,6 +1,11 @@
 import numpy as np
 import pytest
 import torch
+from hydra import compose, initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
+
+import phase_rl.config  # noqa: F401  (registers the schemas)
+from phase_rl.train import CONF_DIR
 
 torch.set_num_threads(1)
 
@@ -22,3 +27,12 @@ def oscillation(seconds=12.0, rate=100.0, frequency=0.8, amplitude=0.12, seed=0,
 @pytest.fixture
 def make_oscillation():
     return oscillation
+
+
+def composed(*overrides):
+    """The root config composed as the entry point composes it, with ``overrides``."""
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(CONF_DIR, version_base="1.3"):
+        cfg = compose("config", overrides=list(overrides))
+    GlobalHydra.instance().clear()
+    return cfg

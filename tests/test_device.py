@@ -4,17 +4,14 @@ from __future__ import annotations
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
-from hydra.core.global_hydra import GlobalHydra
 
-import phase_rl.config  # noqa: F401
 from phase_rl.envs import make_env
 from phase_rl.errors import PhaseRLError
 from phase_rl.modules.qnet import read_checkpoint
 from phase_rl.run import Run
-from phase_rl.train import CONF_DIR
 from phase_rl.transforms.estimation import CalibrationBuffer, MotionSynthesis, PhaseEstimator
 from phase_rl.trainers.dqn import train_dqn
+from conftest import composed
 
 torch.set_num_threads(1)
 
@@ -32,14 +29,6 @@ TINY_ESTIMATED = [
     "trainer.dqn.logger=",
     "progress=false",
 ]
-
-
-def composed(*overrides):
-    GlobalHydra.instance().clear()
-    with initialize_config_dir(CONF_DIR, version_base="1.3"):
-        cfg = compose("config", overrides=list(overrides))
-    GlobalHydra.instance().clear()
-    return cfg
 
 
 def leaves_on(td, device: torch.device) -> list:

@@ -7,18 +7,15 @@ import math
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
-from hydra.core.global_hydra import GlobalHydra
 from omegaconf import OmegaConf
 from tensordict import TensorDict
 
-import phase_rl.config  # noqa: F401
 from phase_rl.envs import make_env
 from phase_rl.errors import CheckpointError, PhaseRLError
 from phase_rl.modules.qnet import load_agent, make_qvalue_actor, read_checkpoint, save_agent, shipped_checkpoint
 from phase_rl.run import Run
 from phase_rl.signal.circular import order_parameter
-from phase_rl.train import CONF_DIR, run_stages
+from phase_rl.train import run_stages
 from phase_rl.trainers.controllers import (
     ConstantAction,
     PhaseLockingController,
@@ -27,6 +24,7 @@ from phase_rl.trainers.controllers import (
 )
 from phase_rl.trainers.dqn import decision_transitions, make_collector, train_dqn, worker_seeds
 from phase_rl.trainers.dqn_eval import group_env_config, rollout, time_averaged_r
+from conftest import composed
 
 torch.set_num_threads(1)
 
@@ -43,14 +41,6 @@ TINY = [
     "trainer.dqn_eval.duration_s=1.0",
     "progress=false",
 ]
-
-
-def composed(*overrides):
-    GlobalHydra.instance().clear()
-    with initialize_config_dir(CONF_DIR, version_base="1.3"):
-        cfg = compose("config", overrides=list(overrides))
-    GlobalHydra.instance().clear()
-    return cfg
 
 
 # ---------------------------------------------------------------------- decision transitions

@@ -27,7 +27,7 @@ from dataclasses import dataclass, fields
 
 import torch
 
-from phase_rl.signal.calibration import orient_like_labels, rotation_onto_x
+from phase_rl.signal.calibration import rotation_onto_x
 
 FEATURE_DIM = 6
 SCALES = ("none", "adaptive")
