@@ -95,3 +95,17 @@ def test_checkpoint_round_trip_and_errors(tmp_path, make_oscillation):
     torch.save({**payload, "config": {**payload["config"], "hidden_size": 32}}, tmp_path / "shape.pt")
     with pytest.raises(CheckpointError, match="do not fit"):
         TrainedEstimator.load(tmp_path / "shape.pt")
+
+
+def test_window_network_as_a_tensordict_module():
+    """TorchRL code calls the estimator through keys: features_window -> phase_sincos."""
+    from tensordict import TensorDict
+
+    from phase_rl.modules.estimator import as_tensordict_module
+
+    estimator = untrained()
+    module = as_tensordict_module(estimator.network)
+    windows = torch.randn(4, estimator.config.window, 6)
+    td = module(TensorDict({"features_window": windows}, batch_size=[4]))
+    with torch.no_grad():
+        torch.testing.assert_close(td["phase_sincos"], estimator.network.window_output(windows))
