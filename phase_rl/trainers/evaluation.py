@@ -88,8 +88,8 @@ def evaluate_estimator(cfg: DictConfig, run: Run) -> None:
 
 def results_table(results: dict) -> str:
     """Markdown: our estimator and the baselines per set, the paper's numbers, the winner."""
-    lines = ["| set | paper LSTM | phase_rl LSTM | " + " | ".join(results["baselines"]) + " | best |"]
-    lines.append("|" + " --- |" * (4 + len(results["baselines"])))
+    columns = ["set", "paper LSTM", "phase_rl LSTM", *results["baselines"], "best"]
+    lines = ["| " + " | ".join(columns) + " |", "|" + " --- |" * len(columns)]
     for name, entry in results["sets"].items():
         scores = {"lstm": entry["lstm"]["mean"], **{b: entry[b]["mean"] for b in results["baselines"]}}
         best = min(scores, key=scores.get)
