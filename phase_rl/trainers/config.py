@@ -33,7 +33,6 @@ class EvaluationConfig:
     score_from_s: float = 3.0  # every estimator and every l is scored from the same sample
     score_edge_s: float = 1.0  # and not in the last second (Hilbert edge effects of the labels)
     baselines: list[str] = field(default_factory=lambda: ["phase_portrait", "echt", "afo"])
-    figure_trajectories: int = 1
 
 
 @dataclass
