@@ -344,6 +344,15 @@ def _is_units_row(cells: Sequence[str]) -> bool:
     return bool(cells) and cells[0] == "" and any(cells)
 
 
+def _take_units_row(rows):
+    """``(line, cells, rows)`` of an optional units row right after the header (None, None if absent)."""
+    first, rows = _peek(rows)
+    if first is not None and _is_units_row(first[1]):
+        next(rows)
+        return first[0], first[1], rows
+    return None, None, rows
+
+
 # --------------------------------------------------------------------------- Vicon Nexus
 
 
@@ -420,11 +429,7 @@ def _vicon_table(path) -> _Table:
         raise _fail(f"{path}:{line}", "the marker-name row names no markers")
     _check_duplicates(str(path), names)
 
-    first, rows = _peek(rows)
-    units_cells, units_line = None, None
-    if first is not None and _is_units_row(first[1]):
-        units_line, units_cells = first
-        next(rows)
+    units_line, units_cells, rows = _take_units_row(rows)
     return _Table(path, "vicon", rate, names, xyz, len(header), units_cells, units_line, rows)
 
 
@@ -503,11 +508,7 @@ def _objects_table(path) -> _Table:
         xyz.append(cols)
     _check_duplicates(str(path), names, "object")
 
-    peeked, rows = _peek(rows)
-    units_cells, units_line = None, None
-    if peeked is not None and _is_units_row(peeked[1]):
-        units_line, units_cells = peeked
-        next(rows)
+    units_line, units_cells, rows = _take_units_row(rows)
     return _Table(path, "objects", rate, names, xyz, len(header), units_cells, units_line, rows)
 
 

@@ -17,7 +17,7 @@ from omegaconf import DictConfig
 
 from phase_rl.data.dataset import load_dataset, split_dataset
 from phase_rl.data.windows import LabelledBatch
-from phase_rl.estimator import calibrate, estimate_offline
+from phase_rl.estimator import calibrate, estimate_offline, stream_phases
 from phase_rl.modules.estimator import TrainedEstimator
 from phase_rl.run import Run
 from phase_rl.signal.baselines import estimate_baseline
@@ -53,11 +53,11 @@ def evaluate_estimator(cfg: DictConfig, run: Run) -> None:
             continue
         batch = batches[name] = LabelledBatch.from_trajectories(splits[name])
         mask = batch.scoring_mask(eval_cfg.score_from_s, eval_cfg.score_edge_s)
-        phases, _ = estimate_offline(estimator, batch.positions, None)
+        calibrated, frame = calibrate(batch.positions, None)  # shared by the LSTM and the baselines
+        phases, _ = stream_phases(estimator, calibrated, frame)
         summary, per_trajectory = score(phases, batch, mask)
         results[f"{name}_error_mean"], results[f"{name}_error_std"] = summary["mean"], summary["std"]
         results["sets"][name] = {"lstm": summary, "n_trajectories": len(splits[name])}
-        calibrated, _ = calibrate(batch.positions, None)
         for baseline in eval_cfg.baselines:
             base_summary, _ = score(estimate_baseline(baseline, calibrated, rate), batch, mask)
             results["baselines"].setdefault(baseline, {})[name] = base_summary["mean"]
