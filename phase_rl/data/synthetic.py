@@ -19,6 +19,9 @@ and the same qualitative features. Every trajectory is built from a latent phase
 * **Secondary components.** ``y, z`` are ellipse (``sin psi``) / arc (``cos 2 psi``)
   components scaled so that PC1 holds the drawn share of the variance (0.90-0.99),
   including the centre drift and the sensor noise.
+* **Near-sinusoidal movers.** In ``cfg.sinusoidal_groups`` each participant's harmonics,
+  stroke asymmetry and dwell are scaled by ``U(0, 0.2)``: movements close to the pure
+  ellipse that the closed loop's motion synthesis draws (none in the default dataset).
 * **Recording.** Slow drift of the movement centre, white sensor noise, a random 3-D
   rotation (PC1 sign convention of phase_rl.signal.calibration kept: the movement axis's
   largest component is positive) and position offset, occlusion gaps (NaN rows).
@@ -49,6 +52,7 @@ COUPLED_CONDITIONS = ("coupled",)
 UNCOUPLED_CONDITIONS = ("blinded",)
 
 BURN_IN_S = 10.0
+SINUSOIDAL_SCALE = 0.2  # participants of cfg.sinusoidal_groups keep at most this share of their waveform's departures
 _TWO_PI = 2.0 * math.pi
 # Spawn-key tags of the three seed levels.
 _PARTICIPANT, _SESSION, _TRAJECTORY = 1, 2, 3
@@ -116,6 +120,9 @@ def _check(cfg: SyntheticConfig) -> None:
         raise PhaseRLError(f"data.synthetic.conditions: repeated names in {list(cfg.conditions)}")
     for name in cfg.conditions:
         _is_coupled(name)
+    outside = [g for g in cfg.sinusoidal_groups if not 1 <= g <= cfg.groups]
+    if outside:
+        raise PhaseRLError(f"data.synthetic.sinusoidal_groups: groups {outside} outside 1..{cfg.groups}")
 
 
 # ---------------------------------------------------------------------------------------
@@ -174,6 +181,10 @@ class _Shape:
         self.mid = 0.5 * float(values.max() + values.min())
         self.half = 0.5 * float(values.max() - values.min())
         return self
+
+    def scaled(self, factor: float) -> "_Shape":
+        """The shape with its departures from a sinusoid (harmonics, asymmetry, dwell) times ``factor``."""
+        return _Shape(h2=self.h2 * factor, a2=self.a2, h3=self.h3 * factor, a3=self.a3, asym=self.asym * factor, dwell=self.dwell * factor)
 
     def stroke_phase(self, phi: np.ndarray) -> np.ndarray:
         return _dwell_warp(_asym_warp(phi, self.asym), self.dwell)
@@ -309,6 +320,8 @@ def _participant(cfg: SyntheticConfig, g: int, p: int) -> _Participant:
     direction /= np.linalg.norm(direction)
     span = cfg.offset_m[1] - cfg.offset_m[0]
     station = direction * rng.uniform(cfg.offset_m[0] + 0.05 * span, cfg.offset_m[1] - 0.05 * span)
+    if g + 1 in cfg.sinusoidal_groups:  # drawn last, so that the other traits stay the same
+        shape = shape.scaled(rng.uniform(0.0, SINUSOIDAL_SCALE))
     return _Participant(
         frequency, amplitude, shape, jitter, share, ellipse, sec_phase, z_weight, z_phase, rotation, station
     )

@@ -61,21 +61,19 @@ def rotation_onto_x(direction: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
     p ~ +x gives the identity; p ~ -x gives the half-turn about an axis orthogonal to p.
     """
     direction = direction / direction.norm(dim=-1, keepdim=True)
-    e_x = torch.zeros_like(direction)
-    e_x[..., 0] = 1.0
-    v = torch.linalg.cross(direction, e_x)
+    x, y, z = direction.unbind(-1)
+    zero = torch.zeros_like(x)
+    v = torch.stack([zero, z, -y], -1)  # p x e_x, written out (a step of every online feature update)
     s2 = (v * v).sum(-1)
-    c = direction[..., 0]
+    c = x
     eye = torch.eye(3, dtype=direction.dtype, device=direction.device).expand(direction.shape[:-1] + (3, 3))
     vx = _skew(v)
     factor = ((1 - c) / s2.clamp(min=eps**2)).unsqueeze(-1).unsqueeze(-1)
     general = eye + vx + vx @ vx * factor
-    # Antiparallel: half-turn about u, a unit vector orthogonal to p (R = 2uu^T - I).
-    helper = torch.zeros_like(direction)
-    helper[..., 2] = 1.0
-    u = torch.linalg.cross(direction, helper)
-    u_fallback = torch.linalg.cross(direction, torch.roll(helper, 1, -1))
-    u = torch.where((u.norm(dim=-1, keepdim=True) < 1e-3), u_fallback, u)
+    # Antiparallel: half-turn about u, a unit vector orthogonal to p (R = 2uu^T - I):
+    # p x e_z, or p x e_x where p is close to e_z.
+    u = torch.stack([y, -x, zero], -1)
+    u = torch.where((u.norm(dim=-1, keepdim=True) < 1e-3), v, u)
     u = u / u.norm(dim=-1, keepdim=True)
     half_turn = 2 * u.unsqueeze(-1) * u.unsqueeze(-2) - eye
     degenerate = (s2 < eps**2).unsqueeze(-1).unsqueeze(-1)

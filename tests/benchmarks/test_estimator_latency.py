@@ -41,6 +41,17 @@ def test_bare_lstm_cell_step(benchmark):
     print(f"\nbare LSTMCell step, {N} rows: {_median_us(benchmark):.1f} us median")
 
 
+def _warmed_up(online: OnlinePhaseEstimator):
+    """Reset ``online`` to N oscillating markers, step past its warm-up; the samples that follow."""
+    online.reset(N)
+    rng = np.random.default_rng(0)
+    t = np.arange(400) / 100
+    positions = 0.1 * np.cos(2 * np.pi * 0.8 * t)[:, None, None] * np.ones((1, N, 3)) + rng.normal(0, 1e-3, (400, N, 3))
+    for sample in positions[:100]:
+        online.step(sample)
+    return iter(np.tile(positions[100:], (200, 1, 1)))
+
+
 @pytest.mark.parametrize("streaming", [True, False], ids=["shipped-streaming", "window-of-10"])
 def test_online_step_8_trajectories(benchmark, streaming):
     estimator = TrainedEstimator.load()
@@ -49,16 +60,20 @@ def test_online_step_8_trajectories(benchmark, streaming):
             type(estimator.config)(**{**estimator.config.__dict__, "streaming": streaming}), estimator.normaliser, estimator.rate
         ).eval()
     online = OnlinePhaseEstimator(estimator, calibration_samples=20)
-    online.reset(N)
-    rng = np.random.default_rng(0)
-    t = np.arange(400) / 100
-    positions = 0.1 * np.cos(2 * np.pi * 0.8 * t)[:, None, None] * np.ones((1, N, 3)) + rng.normal(0, 1e-3, (400, N, 3))
-    for sample in positions[:100]:
-        online.step(sample)
-    samples = iter(np.tile(positions[100:], (200, 1, 1)))
+    samples = _warmed_up(online)
     benchmark(lambda: online.step(next(samples)))
     median = _median_us(benchmark)
     print(f"\nOnlinePhaseEstimator.step, {N} trajectories, streaming={streaming}: {median:.1f} us median")
+
+
+def test_online_step_8_trajectories_onnxruntime(benchmark):
+    pytest.importorskip("onnxruntime")
+    online = OnlinePhaseEstimator.from_checkpoint(calibration_samples=20, backend="onnxruntime")
+    samples = _warmed_up(online)
+    benchmark(lambda: online.step(next(samples)))
+    median = _median_us(benchmark)
+    p99 = float(np.percentile(benchmark.stats.stats.data, 99)) * 1e6
+    print(f"\nOnlinePhaseEstimator.step, {N} trajectories, backend=onnxruntime: {median:.1f} us median, {p99:.1f} us p99")
 
 
 def _closed_loop_env(batch: int):

@@ -1,0 +1,210 @@
+"""Export the streaming estimator for deployment: one step, state + sample -> state + phase.
+
+    python -m phase_rl.export format=onnx|torchscript output=PATH [checkpoint=PATH]
+
+The exported graph is :func:`phase_rl.estimator.estimator_step` traced as it is (feature
+step, normalisation, LSTM, gap extrapolation), so a game engine or a C++ program gets the
+phases phase_rl's own evaluation gets. Inputs: ``calibrated [N, 3]`` (metres, NaN =
+occluded) then the state tensors ``state_<name>`` of :data:`STATE_NAMES`; outputs:
+``phase [N]``, ``measured [N]``, then ``next_state_<name>``. ``N`` (markers) is dynamic.
+A JSON file beside the export (``PATH.json``) holds the names, shapes, dtypes, the model's
+rate and the initial state of one marker; docs/export.md says how to calibrate.
+
+:class:`OnnxStep` runs an ONNX export with onnxruntime; ``OnlinePhaseEstimator(...,
+backend="onnxruntime")`` uses it for its steps.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import logging
+import sys
+import warnings
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from phase_rl.errors import PhaseRLError, run_command
+from phase_rl.estimator import StreamState, estimator_step
+from phase_rl.modules.estimator import TrainedEstimator
+from phase_rl.run import atomic_write_text
+from phase_rl.signal.features import FeatureState
+
+log = logging.getLogger("phase_rl")
+
+FEATURE_FIELDS = tuple(f.name for f in fields(FeatureState))
+STREAM_FIELDS = tuple(f.name for f in fields(StreamState) if f.name != "features")
+STATE_NAMES = FEATURE_FIELDS + STREAM_FIELDS
+FORMATS = ("onnx", "torchscript")
+ONNX_OPSET = 18
+
+
+def state_tensors(state: StreamState) -> list[torch.Tensor]:
+    """The state as a flat list, in :data:`STATE_NAMES` order."""
+    return [getattr(state.features, name) for name in FEATURE_FIELDS] + [getattr(state, name) for name in STREAM_FIELDS]
+
+
+def state_from_tensors(tensors) -> StreamState:
+    """The inverse of :func:`state_tensors`."""
+    tensors = list(tensors)
+    features = FeatureState(**dict(zip(FEATURE_FIELDS, tensors[: len(FEATURE_FIELDS)])))
+    return StreamState(features=features, **dict(zip(STREAM_FIELDS, tensors[len(FEATURE_FIELDS) :])))
+
+
+class EstimatorStep(torch.nn.Module):
+    """:func:`estimator_step` with flat tensor inputs and outputs, for tracing."""
+
+    def __init__(self, estimator: TrainedEstimator):
+        super().__init__()
+        self.estimator = estimator.eval()
+
+    def forward(self, calibrated: torch.Tensor, *state: torch.Tensor):
+        phase, measured, new_state = estimator_step(self.estimator, state_from_tensors(state), calibrated)
+        return (phase, measured, *state_tensors(new_state))
+
+
+def _example(estimator: TrainedEstimator, n: int = 2) -> tuple[torch.Tensor, ...]:
+    state = StreamState.initial(estimator, n, "cpu")
+    return (torch.zeros(n, 3), *state_tensors(state))
+
+
+def input_names() -> list[str]:
+    return ["calibrated"] + [f"state_{name}" for name in STATE_NAMES]
+
+
+def output_names() -> list[str]:
+    return ["phase", "measured"] + [f"next_state_{name}" for name in STATE_NAMES]
+
+
+def _batch_dim(name: str) -> int:
+    return 1 if name in ("hidden", "cell") else 0  # the LSTM state is [layers, N, H]
+
+
+def onnx_bytes(estimator: TrainedEstimator) -> bytes:
+    """The ONNX model of one step (dynamic number of markers)."""
+    estimator = estimator.cpu().eval()
+    markers = torch.export.Dim("markers", min=2)
+    shapes = ({0: markers}, tuple({_batch_dim(name): markers} for name in STATE_NAMES))  # (calibrated, *state)
+    buffer = io.BytesIO()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        program = torch.onnx.export(
+            EstimatorStep(estimator), _example(estimator), dynamo=True, opset_version=ONNX_OPSET,
+            input_names=input_names(), output_names=output_names(), dynamic_shapes=shapes,
+            verbose=False, optimize=True,
+        )
+        program.save(buffer)
+    return buffer.getvalue()
+
+
+def torchscript_module(estimator: TrainedEstimator) -> torch.jit.ScriptModule:
+    """The TorchScript (traced, frozen) module of one step, loadable with libtorch's ``torch::jit::load``."""
+    estimator = estimator.cpu().eval()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        traced = torch.jit.trace(EstimatorStep(estimator), _example(estimator), check_trace=False)
+        return torch.jit.freeze(traced.eval())
+
+
+def interface(estimator: TrainedEstimator, fmt: str, checkpoint: str) -> dict:
+    """What a program needs beside the graph: names, shapes, rate and the initial state of one marker."""
+    initial = state_tensors(StreamState.initial(estimator, 1, "cpu"))
+    return {
+        "format": fmt,
+        "checkpoint": checkpoint,
+        "rate_hz": estimator.rate,
+        "window": estimator.config.window,
+        "streaming": estimator.config.streaming,
+        "inputs": [{"name": "calibrated", "shape": ["N", 3], "dtype": "float32"}]
+        + [
+            {"name": f"state_{name}", "shape": ["N" if i == _batch_dim(name) else s for i, s in enumerate(t.shape)],
+             "dtype": str(t.dtype).removeprefix("torch.")}
+            for name, t in zip(STATE_NAMES, initial)
+        ],
+        "outputs": ["phase", "measured"] + [f"next_state_{name}" for name in STATE_NAMES],
+        "initial_state": {name: t.squeeze(_batch_dim(name)).tolist() for name, t in zip(STATE_NAMES, initial)},
+    }
+
+
+class OnnxStep:
+    """One estimator step through onnxruntime (one thread): ``(state, calibrated) -> (phase, measured, state)``.
+
+    The state is the list of numpy arrays of :data:`STATE_NAMES`.
+    """
+
+    def __init__(self, model: bytes | str | Path):
+        try:
+            import onnxruntime
+        except ImportError:
+            raise PhaseRLError("backend=onnxruntime needs onnxruntime: pip install 'phase_rl[export]'") from None
+        options = onnxruntime.SessionOptions()
+        options.intra_op_num_threads = 1
+        options.inter_op_num_threads = 1
+        options.log_severity_level = 3
+        source = model if isinstance(model, bytes) else str(model)
+        self.session = onnxruntime.InferenceSession(source, options, providers=["CPUExecutionProvider"])
+        self._inputs = input_names()
+        self._outputs = output_names()
+
+    def initial(self, estimator: TrainedEstimator, n: int) -> list[np.ndarray]:
+        return [t.numpy() for t in state_tensors(StreamState.initial(estimator, n, "cpu"))]
+
+    def __call__(self, state: list[np.ndarray], calibrated: np.ndarray):
+        feed = dict(zip(self._inputs, [np.ascontiguousarray(calibrated, dtype=np.float32), *state]))
+        phase, measured, *new_state = self.session.run(self._outputs, feed)
+        return phase, measured, new_state
+
+
+@dataclass
+class ExportConfig:
+    format: str = "onnx"
+    output: str = "???"
+    checkpoint: str | None = None
+
+
+def parse(argv: list[str]) -> ExportConfig:
+    try:
+        cfg = OmegaConf.merge(OmegaConf.structured(ExportConfig), OmegaConf.from_dotlist(argv))
+        if OmegaConf.is_missing(cfg, "output"):
+            raise PhaseRLError("missing output=...; usage: python -m phase_rl.export format=onnx|torchscript output=PATH")
+        cfg = OmegaConf.to_object(cfg)
+    except OmegaConfBaseException as error:
+        raise PhaseRLError(str(error).splitlines()[0]) from None
+    if cfg.format not in FORMATS:
+        raise PhaseRLError(f"format={cfg.format}: not one of {', '.join(FORMATS)}")
+    return cfg
+
+
+def export(cfg: ExportConfig) -> str:
+    """Write the export and its interface JSON (both atomically); returns the summary line."""
+    estimator = TrainedEstimator.load(cfg.checkpoint)
+    output = Path(cfg.output)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    tmp = output.with_name(f".{output.name}.tmp")
+    try:
+        if cfg.format == "onnx":
+            tmp.write_bytes(onnx_bytes(estimator))
+        else:
+            with warnings.catch_warnings():  # torch.jit is deprecated in favour of torch.export; libtorch still loads it
+                warnings.simplefilter("ignore", DeprecationWarning)
+                torch.jit.save(torchscript_module(estimator), str(tmp))
+        tmp.replace(output)
+    finally:
+        tmp.unlink(missing_ok=True)
+    spec = interface(estimator, cfg.format, cfg.checkpoint or "shipped")
+    atomic_write_text(output.with_name(output.name + ".json"), json.dumps(spec, indent=2) + "\n")
+    size = output.stat().st_size / 1024
+    return f"{output}: {cfg.format} step of the estimator ({size:.0f} KB), interface in {output.name}.json"
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_command(lambda args: export(parse(args)), argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,122 @@
+"""Export of the streaming estimator (ONNX, TorchScript) and the onnxruntime backend."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from phase_rl.estimator import OnlinePhaseEstimator, calibrate, stream_phases
+from phase_rl.export import main
+from phase_rl.modules.estimator import TrainedEstimator
+
+onnxruntime = pytest.importorskip("onnxruntime")
+
+CALIBRATION = 50
+
+
+@pytest.fixture(scope="module")
+def positions() -> np.ndarray:
+    """Three markers, 12 s at 100 Hz, one of them occluded for 0.4 s: ``[T, 3, 3]``."""
+    rng = np.random.default_rng(3)
+    t = np.arange(1200) / 100.0
+    markers = []
+    for k, frequency in enumerate((0.5, 0.8, 1.1)):
+        phase = 2 * np.pi * frequency * t + k
+        xyz = np.stack([0.12 * np.cos(phase), 0.03 * np.sin(phase), 0.01 * np.cos(2 * phase)], -1) + [0.3, 1.0, 0.8]
+        markers.append(xyz + rng.normal(0.0, 5e-4, xyz.shape))
+    out = np.stack(markers, 1)
+    out[500:540, 1] = np.nan
+    return out
+
+
+@pytest.fixture(scope="module")
+def reference(positions):
+    """Phases of phase_rl's own evaluation path (PyTorch), and the calibrated input it saw."""
+    estimator = TrainedEstimator.load()
+    calibrated, rotation = calibrate(torch.from_numpy(positions).transpose(0, 1), CALIBRATION)
+    calibrated[:, : CALIBRATION - 1] = float("nan")
+    phases, measured = stream_phases(estimator, calibrated, rotation)
+    return calibrated.float(), rotation.float(), phases.numpy(), measured.numpy()
+
+
+def _initial_state(spec: dict, n: int) -> list[np.ndarray]:
+    """The initial state of ``n`` markers from the interface JSON, as a foreign program builds it."""
+    state = []
+    for entry in spec["inputs"][1:]:
+        value = np.asarray(spec["initial_state"][entry["name"].removeprefix("state_")], dtype=entry["dtype"])
+        axis = entry["shape"].index("N")
+        state.append(np.ascontiguousarray(np.repeat(np.expand_dims(value, axis), n, axis)))
+    return state
+
+
+def _assert_same_phases(phases: np.ndarray, expected: np.ndarray) -> None:
+    assert np.array_equal(np.isnan(phases), np.isnan(expected))
+    difference = np.angle(np.exp(1j * (phases - expected)))
+    assert np.nanmax(np.abs(difference)) < 1e-4
+
+
+@pytest.fixture(scope="module")
+def onnx_export(tmp_path_factory):
+    path = tmp_path_factory.mktemp("export") / "step.onnx"
+    assert main(["format=onnx", f"output={path}"]) == 0
+    return path
+
+
+def test_onnx_file_run_by_onnxruntime_gives_the_pytorch_phases(onnx_export, reference):
+    calibrated, rotation, expected, expected_measured = reference
+    spec = json.loads(onnx_export.with_name("step.onnx.json").read_text())
+    assert spec["rate_hz"] == 100.0 and spec["inputs"][0]["name"] == "calibrated"
+    session = onnxruntime.InferenceSession(str(onnx_export), providers=["CPUExecutionProvider"])
+    names = [i.name for i in session.get_inputs()]
+    n = calibrated.shape[0]
+    state = _initial_state(spec, n)
+    state[names.index("state_frame") - 1] = rotation.numpy()  # the calibration's rotation
+    phases, measured = [], []
+    for t in range(calibrated.shape[1]):
+        phase, flag, *state = session.run(None, dict(zip(names, [calibrated[:, t].numpy(), *state])))
+        phases.append(phase)
+        measured.append(flag)
+    _assert_same_phases(np.stack(phases, 1), expected)
+    assert np.array_equal(np.stack(measured, 1), expected_measured)
+
+
+@pytest.mark.filterwarnings("ignore:`torch.jit.load` is deprecated")
+def test_torchscript_file_gives_the_pytorch_phases(tmp_path, reference):
+    calibrated, rotation, expected, _ = reference
+    path = tmp_path / "step.pt"
+    assert main(["format=torchscript", f"output={path}"]) == 0
+    module = torch.jit.load(str(path))
+    spec = json.loads((tmp_path / "step.pt.json").read_text())
+    state = [torch.from_numpy(a) for a in _initial_state(spec, calibrated.shape[0])]
+    state[[e["name"] for e in spec["inputs"][1:]].index("state_frame")] = rotation
+    phases = []
+    for t in range(calibrated.shape[1]):
+        phase, _, *state = module(calibrated[:, t], *state)
+        phases.append(phase.numpy())
+    _assert_same_phases(np.stack(phases, 1), expected)
+
+
+def test_onnxruntime_backend_steps_like_the_torch_backend(positions):
+    torch_backend = OnlinePhaseEstimator.from_checkpoint(calibration_samples=CALIBRATION)
+    onnx_backend = OnlinePhaseEstimator.from_checkpoint(calibration_samples=CALIBRATION, backend="onnxruntime")
+    for n, markers in ((3, positions), (1, positions[:, 1:2])):
+        torch_backend.reset(n)
+        onnx_backend.reset(n)
+        expected = np.stack([torch_backend.step(sample) for sample in markers])
+        phases = np.stack([onnx_backend.step(sample) for sample in markers])
+        _assert_same_phases(phases, expected)
+        assert np.array_equal(onnx_backend.measured.numpy(), torch_backend.measured.numpy())
+
+
+def test_bad_format_and_missing_checkpoint_fail_in_one_line_and_write_nothing(tmp_path, capsys):
+    assert main(["format=tflite", f"output={tmp_path / 'a.onnx'}"]) == 2
+    assert main(["format=onnx", f"output={tmp_path / 'b.onnx'}", f"checkpoint={tmp_path / 'none.pt'}"]) == 2
+    errors = capsys.readouterr().err.strip().splitlines()
+    assert errors[0] == "error: format=tflite: not one of onnx, torchscript"
+    assert errors[1].startswith("error: ") and "none.pt" in errors[1] and "not found" in errors[1]
+    assert list(tmp_path.iterdir()) == []
+    with pytest.raises(Exception, match="backend=tpu"):
+        OnlinePhaseEstimator.from_checkpoint(backend="tpu")
