@@ -19,6 +19,7 @@ from __future__ import annotations
 import io
 import json
 import logging
+import math
 import sys
 import warnings
 from dataclasses import dataclass, fields
@@ -127,8 +128,14 @@ def interface(estimator: TrainedEstimator, fmt: str, checkpoint: str) -> dict:
             for name, t in zip(STATE_NAMES, initial)
         ],
         "outputs": ["phase", "measured"] + [f"next_state_{name}" for name in STATE_NAMES],
-        "initial_state": {name: t.squeeze(_batch_dim(name)).tolist() for name, t in zip(STATE_NAMES, initial)},
+        # null stands for NaN ("no phase yet"), which JSON cannot write
+        "initial_state": {name: _json_values(t.squeeze(_batch_dim(name))) for name, t in zip(STATE_NAMES, initial)},
     }
+
+
+def _json_values(tensor: torch.Tensor):
+    values = tensor.tolist()
+    return None if isinstance(values, float) and math.isnan(values) else values
 
 
 class OnnxStep:
@@ -197,7 +204,7 @@ def export(cfg: ExportConfig) -> str:
     finally:
         tmp.unlink(missing_ok=True)
     spec = interface(estimator, cfg.format, cfg.checkpoint or "shipped")
-    atomic_write_text(output.with_name(output.name + ".json"), json.dumps(spec, indent=2) + "\n")
+    atomic_write_text(output.with_name(output.name + ".json"), json.dumps(spec, indent=2, allow_nan=False) + "\n")
     size = output.stat().st_size / 1024
     return f"{output}: {cfg.format} step of the estimator ({size:.0f} KB), interface in {output.name}.json"
 

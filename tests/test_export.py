@@ -46,7 +46,8 @@ def _initial_state(spec: dict, n: int) -> list[np.ndarray]:
     """The initial state of ``n`` markers from the interface JSON, as a foreign program builds it."""
     state = []
     for entry in spec["inputs"][1:]:
-        value = np.asarray(spec["initial_state"][entry["name"].removeprefix("state_")], dtype=entry["dtype"])
+        value = spec["initial_state"][entry["name"].removeprefix("state_")]
+        value = np.asarray(np.nan if value is None else value, dtype=entry["dtype"])
         axis = entry["shape"].index("N")
         state.append(np.ascontiguousarray(np.repeat(np.expand_dims(value, axis), n, axis)))
     return state
