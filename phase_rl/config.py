@@ -28,6 +28,7 @@ class Config:
     device: str = "cpu"
     threads: int = 1  # torch intra-op threads
     progress: bool = True
+    resume: bool = False  # continue the training stages from the training states in the run directory
     data: DataConfig = field(default_factory=DataConfig)
     model: EstimatorConfig = field(default_factory=EstimatorConfig)
     env: KuramotoEnvConfig = field(default_factory=KuramotoEnvConfig)

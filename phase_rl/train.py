@@ -33,6 +33,7 @@ STAGES = {
     "dqn": "phase_rl.trainers.dqn:train_dqn",
     "dqn_eval": "phase_rl.trainers.dqn_eval:evaluate_agents",
     "closed_loop": "phase_rl.trainers.closed_loop:run_closed_loop",
+    "gap_eval": "phase_rl.trainers.gaps:evaluate_gaps",
 }
 
 
@@ -46,9 +47,14 @@ def resolve_stage(name: str):
 def run_stages(cfg: DictConfig, run_dir: Path) -> Run:
     """Run every stage of ``cfg.stages`` in ``run_dir``; returns the finished Run."""
     stages = [resolve_stage(name) for name in cfg.stages]
+    run = Run(dir=run_dir)
+    if cfg.resume:  # the training stages continue from their states (phase_rl.trainers.checkpointing)
+        from phase_rl.trainers.checkpointing import check_resumable
+
+        check_resumable(cfg, run_dir)
+        run.results = previous_results(run_dir)
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
-    run = Run(dir=run_dir)
     atomic_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
     run.record({"name": cfg.name, "stages": list(cfg.stages)})
     for name, stage in zip(cfg.stages, stages):
@@ -56,6 +62,18 @@ def run_stages(cfg: DictConfig, run_dir: Path) -> Run:
         stage(cfg, run)
     run.record({"finished": True})  # every stage done (phase_rl.report tells killed jobs apart)
     return run
+
+
+def previous_results(run_dir: Path) -> dict:
+    """The results.json of an interrupted run (its stages record theirs again as they finish)."""
+    try:
+        results = json.loads((run_dir / "results.json").read_text())
+    except (OSError, ValueError):
+        return {}
+    if not isinstance(results, dict):
+        return {}
+    results.pop("finished", None)
+    return results
 
 
 def record_failure(hydra_cfg: DictConfig, run_dir: Path, error: Exception) -> None:

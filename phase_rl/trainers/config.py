@@ -21,6 +21,7 @@ class SupervisedConfig:
     buffer_samples: list[int] = field(default_factory=lambda: [10, 20, 50, 100, 200, 300])
     logger: str = "csv"  # a torchrl logger: csv, tensorboard
     log_every: int = 200
+    save_every: int = 500  # optimiser steps between training states (also one at each epoch end); 0: never
     checkpoint: str | None = None  # where to also copy the best checkpoint (e.g. the shipped one)
 
 
@@ -73,6 +74,9 @@ class DQNConfig:
     eval_trials: int = 8
     eval_duration_s: float = 30.0
     eval_seed: int = 54321
+    # frames between training states (at the first collection boundary past each multiple,
+    # and after the last collection); 0: never
+    save_every_frames: int = 288_000
     checkpoint: str | None = None  # where to also copy the saved checkpoint (e.g. the shipped one)
 
 
@@ -92,8 +96,18 @@ class DQNEvalConfig:
 
 
 @dataclass
+class GapEvalConfig:
+    """Planted marker gaps in the test trajectories (stage ``gap_eval``, phase_rl/trainers/gaps.py)."""
+
+    gap_s: list[float] = field(default_factory=lambda: [0.05, 0.1, 0.2, 0.5, 1.0, 2.0])
+    calibration_samples: int = 200  # the buffer of ``estimate``'s default
+    seed: int = 0
+
+
+@dataclass
 class TrainerConfig:
     supervised: SupervisedConfig = field(default_factory=SupervisedConfig)
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
     dqn: DQNConfig = field(default_factory=DQNConfig)
     dqn_eval: DQNEvalConfig = field(default_factory=DQNEvalConfig)
+    gaps: GapEvalConfig = field(default_factory=GapEvalConfig)

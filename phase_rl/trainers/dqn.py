@@ -14,6 +14,10 @@ state at the next decision.
 Every ``eval_every_frames`` the greedy agent is validated (⟨r⟩ over ``eval_trials`` runs of
 ``eval_duration_s`` on ``eval_seed``, seeds the evaluation stage never uses) and the agent
 with the best validation ⟨r⟩ is the one saved.
+
+Every ``save_every_frames`` (at collection boundaries) the whole training state is saved to
+``dqn/training_state_<env>.pt``; ``resume=true`` continues from it (docs/dqn.md, "Resuming
+training": bit for bit with one collector process).
 """
 
 from __future__ import annotations
@@ -41,6 +45,16 @@ from phase_rl.envs.kuramoto import make_worker_env, resolve_device
 from phase_rl.errors import PhaseRLError
 from phase_rl.modules.qnet import make_qvalue_actor, save_agent
 from phase_rl.run import Run
+from phase_rl.trainers.checkpointing import (
+    capture_rng,
+    check_config,
+    config_sections,
+    load_training_state,
+    restore_logger,
+    restore_rng,
+    save_training_state,
+    training_state_path,
+)
 
 log = logging.getLogger("phase_rl")
 
@@ -106,16 +120,20 @@ def worker_seeds(seed: int, num_collectors: int) -> list[int]:
     return [int(seed) + 1_000_003 * (i + 1) for i in range(num_collectors)]
 
 
-def make_collector(cfg: DictConfig, env, policy, device: torch.device) -> Collector:
+def make_collector(cfg: DictConfig, env, policy, device: torch.device, done_frames: int = 0) -> Collector:
     """The collector of ``trainer.dqn``: one process over ``env`` (``num_collectors = 1``) or
     ``num_collectors`` worker processes, each with its own batched env of num_envs / N envs
     seeded by ``worker_seeds``; batches [num_envs, T] either way (workers concatenated on
-    the env dimension), ``frames_per_batch`` frames in all per batch."""
+    the env dimension), ``frames_per_batch`` frames in all per batch.
+
+    ``done_frames``: the frames a resumed run has collected already; the collector collects
+    the rest, with random actions only for what is left of ``init_random_frames`` (and the
+    workers' envs seeded from ``seed + done_frames``: not the episodes of the first start)."""
     dcfg = cfg.trainer.dqn
     common = dict(
         frames_per_batch=dcfg.frames_per_batch,
-        total_frames=dcfg.total_frames,
-        init_random_frames=dcfg.init_random_frames,
+        total_frames=dcfg.total_frames - done_frames,
+        init_random_frames=max(0, dcfg.init_random_frames - done_frames),
         device=device,
         auto_register_policy_transforms=False,  # the policy is memoryless: no InitTracker needed
     )
@@ -125,9 +143,102 @@ def make_collector(cfg: DictConfig, env, policy, device: torch.device) -> Collec
     # picklable env constructors: a top-level function over a plain dict (no DictConfig, no lambda)
     plain = OmegaConf.to_container(cfg, resolve=True)
     fns = [functools.partial(make_worker_env, plain, dcfg.num_envs // n, str(device), s)
-           for s in worker_seeds(cfg.seed, n)]
+           for s in worker_seeds(cfg.seed + done_frames, n)]
     return Collector(fns, policy, num_collectors=n, sync=True, cat_results=0,
                      num_threads=int(dcfg.collector_threads) if dcfg.collector_threads else None, **common)
+
+# ---------------------------------------------------------------------- training state (resume=true)
+# what a DQN training state belongs to (a resumed run must have the same)
+STATE_SECTIONS = ["seed", "data", "model", "env", "transforms", "trainer.dqn"]
+
+# the per-env state phase_rl's transforms keep outside the tensordict (transforms/estimation.py);
+# SyncObservation is stateless
+TRANSFORM_STATE = {
+    "MotionSynthesis": ("generator",),
+    "CalibrationBuffer": ("buffer", "count", "calibration"),
+    "PhaseEstimator": ("state",),
+}
+
+
+def env_state(env) -> dict:
+    """What an env of ``make_env`` holds besides its tensordict: the Kuramoto RNG and the
+    transforms' per-env state (calibration buffers, LSTM states, motion noise RNG)."""
+    transforms = []
+    for transform in env.transform:
+        names = TRANSFORM_STATE.get(type(transform).__name__, ())
+        values = {name: getattr(transform, name) for name in names}
+        transforms.append({
+            "generators": {n: v.get_state() for n, v in values.items() if isinstance(v, torch.Generator)},
+            "values": {n: copy.deepcopy(v) for n, v in values.items() if not isinstance(v, torch.Generator)},
+        })
+    return {"rng": env.base_env.rng.get_state(), "transforms": transforms}
+
+
+def load_env_state(env, state: dict) -> None:
+    env.base_env.rng.set_state(state["rng"].cpu())
+    for transform, saved in zip(env.transform, state["transforms"]):
+        for name, generator_state in saved["generators"].items():
+            getattr(transform, name).set_state(generator_state.cpu())
+        for name, value in saved["values"].items():
+            setattr(transform, name, value)
+
+
+def collection_state(collector, envs: dict) -> dict:
+    """The envs' state between two collections: their RNGs and transforms' state and, with one
+    process, the collector's carrier (the tensordict of the next step: phases, frequencies,
+    sample counts of every env). Worker processes (num_collectors > 1) keep their envs to
+    themselves: no carrier then."""
+    carrier = getattr(collector, "_carrier", None)  # single process only; torchrl has no public getter
+    return {
+        "carrier": carrier.clone() if carrier is not None else None,
+        "envs": {name: env_state(env) for name, env in envs.items() if env is not None},
+    }
+
+
+def restore_collection(collector, envs: dict, state: dict) -> bool:
+    """Put the envs back where the interrupted run left them; False without a carrier (the
+    resumed run's envs then start new episodes)."""
+    for name, saved in state["envs"].items():
+        if envs.get(name) is not None:
+            load_env_state(envs[name], saved)
+    carrier = state["carrier"]
+    if carrier is None or getattr(collector, "_carrier", None) is None:
+        return False
+    collector._carrier = carrier if collector._carrier.device is not None else carrier.clear_device_()
+    return True
+
+
+def save_dqn_state(path: Path, cfg: DictConfig, progress: dict, modules: dict, logger, collector, envs: dict) -> None:
+    """Save the training state at a collection boundary (``progress``: counters + best agent;
+    ``modules``: everything with a ``state_dict``, replay buffer included)."""
+    save_training_state(path, {
+        "config": config_sections(cfg, STATE_SECTIONS),
+        "progress": progress,
+        "modules": {name: module.state_dict() for name, module in modules.items()},
+        "logger": logger.state_dict() if logger is not None else None,
+        "collection": collection_state(collector if int(cfg.trainer.dqn.num_collectors) == 1 else None, envs),
+        "rng": capture_rng(),
+    })
+
+
+def restore_dqn_state(state: dict, modules: dict, logger, collector, envs: dict) -> dict:
+    """Load a state of :func:`save_dqn_state` (loaded onto the run's device, config-checked)
+    into the freshly built modules and collector; the RNGs last. Returns its ``progress``."""
+    for name, module in modules.items():
+        module.load_state_dict(state["modules"][name])
+    restore_logger(logger, state["logger"])
+    if not restore_collection(collector, envs, state["collection"]):
+        log.warning("dqn: the worker processes' envs are not restored: the resumed run starts new episodes "
+                    "(docs/dqn.md, Resuming training)")
+    restore_rng(state["rng"])
+    return dict(state["progress"])
+
+
+def save_due(frames: int, batch_frames: int, dcfg: DictConfig) -> bool:
+    """Save after this batch (``batch_frames`` up to ``frames``)? When it reached a multiple of
+    ``save_every_frames``, and after the last one (a resumed finished stage trains no more)."""
+    every = int(dcfg.save_every_frames)
+    return every > 0 and (frames // every > (frames - batch_frames) // every or frames >= dcfg.total_frames)
 
 
 def train_dqn(cfg: DictConfig, run: Run) -> Path:
@@ -180,8 +291,15 @@ def train_dqn(cfg: DictConfig, run: Run) -> Path:
         target_updater = HardUpdate(loss_module, value_network_update_interval=dcfg.hard_update_interval)
     optimizer = torch.optim.Adam(loss_module.parameters(), lr=dcfg.lr)
 
+    # --- resume: the training state of the interrupted run, if asked for and there is one
+    state_path = training_state_path(cfg, run.dir, "dqn")
+    resumed = load_training_state(state_path, device) if cfg.resume and state_path.is_file() else None
+    if resumed is not None:
+        check_config(state_path, resumed["config"], cfg)
+
     # --- data: collector over the batched env, replay buffer of decision transitions
-    collector = make_collector(cfg, env, policy, device)
+    done_frames = resumed["progress"]["frames"] if resumed is not None else 0
+    collector = make_collector(cfg, env, policy, device, done_frames=done_frames)
     replay_buffer = TensorDictReplayBuffer(
         storage=LazyTensorStorage(dcfg.buffer_size, device=device),
         sampler=RandomSampler(),
@@ -194,15 +312,23 @@ def train_dqn(cfg: DictConfig, run: Run) -> Path:
         val_cfg = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
         val_cfg.env.episode_length_s = float(dcfg.eval_duration_s)
         validation_env = make_env(val_cfg, batch_size=[dcfg.eval_trials], device=device, seed=dcfg.eval_seed)
-    best = {"r": -math.inf, "frames": 0, "state_dict": None}
-    next_eval = dcfg.eval_every_frames
 
-    frames = 0
-    updates = 0
+    # everything a training state holds (save_dqn_state / restore_dqn_state)
+    modules = {"loss": loss_module, "optimizer": optimizer, "target_updater": target_updater,
+               "exploration": greedy, "replay_buffer": replay_buffer}
+    envs = {"train": env, "validation": validation_env}
+    counters = {"frames": 0, "updates": 0, "batches": 0, "next_eval": dcfg.eval_every_frames, "r_recent": float("nan"),
+                "best": {"r": -math.inf, "frames": 0, "state_dict": None}}
+    if resumed is not None:
+        counters = restore_dqn_state(resumed, modules, logger, collector, envs)
+        log.info("dqn %s: resumed from %s at %d frames", base.name, state_path, counters["frames"])
+    frames, updates, next_eval = counters["frames"], counters["updates"], counters["next_eval"]
+    best, r_recent = counters["best"], counters["r_recent"]
+
     start = time.perf_counter()
-    progress = tqdm.tqdm(total=dcfg.total_frames, disable=not cfg.progress, desc=f"dqn {base.name}", unit="frame")
-    r_recent = float("nan")
-    for i, data in enumerate(collector):
+    progress = tqdm.tqdm(total=dcfg.total_frames, initial=frames, disable=not cfg.progress, desc=f"dqn {base.name}",
+                         unit="frame")
+    for i, data in enumerate(collector, start=counters["batches"]):  # (a resumed finished run: none left)
         if data.batch_dims != 2:  # [workers, envs per worker, T] if a backend stacks the workers
             data = data.reshape(-1, data.shape[-1])
         frames += data.numel()
@@ -229,7 +355,7 @@ def train_dqn(cfg: DictConfig, run: Run) -> Path:
             logger.log_scalar("train/r_mean", r_recent, step=frames)
             logger.log_scalar("train/epsilon", greedy.eps.item(), step=frames)
             logger.log_scalar("train/updates", updates, step=frames)
-            logger.log_scalar("train/fps", frames / (time.perf_counter() - start), step=frames)
+            logger.log_scalar("train/fps", (frames - done_frames) / (time.perf_counter() - start), step=frames)
             if losses:
                 logger.log_scalar("train/loss", torch.stack(losses).mean().item(), step=frames)
         if validation_env is not None and (frames >= next_eval or frames >= dcfg.total_frames):
@@ -243,6 +369,10 @@ def train_dqn(cfg: DictConfig, run: Run) -> Path:
                      best["r"], best["frames"])
         progress.set_postfix(r=f"{r_recent:.3f}", eps=f"{greedy.eps.item():.2f}")
         collector.update_policy_weights_()
+        if save_due(frames, data.numel(), dcfg):
+            counters = {"frames": frames, "updates": updates, "batches": i + 1, "next_eval": next_eval,
+                        "r_recent": r_recent, "best": best}
+            save_dqn_state(state_path, cfg, counters, modules, logger, collector, envs)
     progress.close()
     collector.shutdown()
     seconds = time.perf_counter() - start

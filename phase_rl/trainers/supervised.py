@@ -8,10 +8,12 @@ own normaliser, fitted on train + val only.
 
 from __future__ import annotations
 
+import functools
 import logging
 import random
 import shutil
 import time
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
@@ -25,6 +27,16 @@ from phase_rl.estimator import calibrate, trajectory_features
 from phase_rl.modules.estimator import TrainedEstimator, estimator_config_from
 from phase_rl.run import Run
 from phase_rl.signal.features import Normaliser
+from phase_rl.trainers.checkpointing import (
+    capture_rng,
+    check_config,
+    config_sections,
+    load_training_state,
+    restore_logger,
+    restore_rng,
+    save_training_state,
+    training_state_path,
+)
 
 log = logging.getLogger("phase_rl")
 
@@ -109,8 +121,58 @@ def make_scheduler(optimiser: torch.optim.Optimizer, schedule: str, total_steps:
     raise ValueError(f"trainer.supervised.lr_schedule must be 'constant' or 'cosine', got {schedule!r}")
 
 
+# what a training state of the estimator belongs to (a resumed run must have the same)
+STATE_SECTIONS = ["seed", "data", "model", "trainer.supervised"]
+
+
+@dataclass
+class Progress:
+    """Where the estimator's training is: all a resumed run needs besides modules and RNGs."""
+
+    epoch: int = 0  # epochs finished
+    step: int = 0  # optimiser steps, in all
+    step_in_epoch: int = 0  # of the unfinished epoch ``epoch``
+    order: torch.Tensor | None = None  # its windows, in the order drawn for it (None: not drawn yet)
+    running: float = 0.0  # the sum of its train losses so far
+    best: float = float("inf")  # the best validation loss (the one of checkpoints/estimator.pt)
+    history: list[dict] = field(default_factory=list)
+
+
+def save_estimator_state(path: Path, cfg: DictConfig, progress: Progress, estimator, optimiser, scheduler,
+                         logger, generator: torch.Generator) -> None:
+    """Save the training state after an optimiser step or an epoch end (atomic)."""
+    save_training_state(path, {
+        "config": config_sections(cfg, STATE_SECTIONS),
+        "progress": asdict(progress),
+        "network": estimator.network.state_dict(),
+        "optimiser": optimiser.state_dict(),
+        "scheduler": scheduler.state_dict(),
+        "logger": logger.state_dict() if logger is not None else None,
+        "rng": capture_rng({"windows": generator}),
+    })
+
+
+def restore_estimator_state(path: Path, cfg: DictConfig, estimator, optimiser, scheduler, logger,
+                            generator: torch.Generator) -> Progress:
+    """Load a state of :func:`save_estimator_state` into the freshly built modules; the RNGs
+    are restored last, so the next step draws what the interrupted run would have drawn."""
+    state = load_training_state(path)
+    check_config(path, state["config"], cfg)
+    estimator.network.load_state_dict(state["network"])
+    optimiser.load_state_dict(state["optimiser"])
+    scheduler.load_state_dict(state["scheduler"])
+    restore_logger(logger, state["logger"])
+    restore_rng(state["rng"], {"windows": generator})
+    return Progress(**state["progress"])
+
+
 def train_estimator(cfg: DictConfig, run: Run) -> None:
-    """Stage ``estimator``: train, keep the best epoch, save ``checkpoints/estimator.pt``."""
+    """Stage ``estimator``: train, keep the best epoch, save ``checkpoints/estimator.pt``.
+
+    Every ``save_every`` optimiser steps and at each epoch end the training state is saved
+    (``checkpoints/training_state.pt``); with ``resume=true`` training continues from it at
+    the next step, bit for bit the run that was not interrupted.
+    """
     train_cfg = cfg.trainer.supervised
     torch.manual_seed(cfg.seed)
     start = time.perf_counter()
@@ -127,49 +189,67 @@ def train_estimator(cfg: DictConfig, run: Run) -> None:
     scheduler = make_scheduler(optimiser, train_cfg.lr_schedule, steps_per_epoch * train_cfg.epochs)
 
     checkpoint = run.path("checkpoints", "estimator.pt")
-    best, history, step = float("inf"), [], 0
-    for epoch in range(train_cfg.epochs):
+    state_path = training_state_path(cfg, run.dir, "estimator")
+    save = functools.partial(save_estimator_state, state_path, cfg, estimator=estimator, optimiser=optimiser,
+                             scheduler=scheduler, logger=logger, generator=generator)
+    progress, resumed_from = Progress(), None
+    if cfg.resume and state_path.is_file():
+        progress = restore_estimator_state(state_path, cfg, estimator, optimiser, scheduler, logger, generator)
+        resumed_from = progress.step
+        log.info("resumed from %s: epoch %d, step %d", state_path, progress.epoch + 1, progress.step)
+    for epoch in range(progress.epoch, train_cfg.epochs):
         estimator.train()
-        order = torch.randperm(len(sets["train"]), generator=generator)[: steps_per_epoch * train_cfg.batch_size]
-        bar = tqdm(order.view(steps_per_epoch, -1), desc=f"epoch {epoch + 1}/{train_cfg.epochs}", disable=not cfg.progress)
-        running = 0.0
+        if progress.order is None:
+            drawn = torch.randperm(len(sets["train"]), generator=generator)
+            progress.order = drawn[: steps_per_epoch * train_cfg.batch_size]
+        batches = progress.order.view(steps_per_epoch, -1)[progress.step_in_epoch :]
+        bar = tqdm(batches, desc=f"epoch {epoch + 1}/{train_cfg.epochs}", disable=not cfg.progress,
+                   initial=progress.step_in_epoch, total=steps_per_epoch)
         for rows in bar:
             loss = window_loss(estimator, *sets["train"].batch(rows, estimator))
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()
             scheduler.step()
-            step += 1
-            running += loss.item()
-            if step % train_cfg.log_every == 0:
-                logger.log_scalar("train/loss", loss.item(), step=step)
+            progress.step += 1
+            progress.step_in_epoch += 1
+            progress.running += loss.item()
+            if progress.step % train_cfg.log_every == 0:
+                logger.log_scalar("train/loss", loss.item(), step=progress.step)
                 bar.set_postfix(loss=f"{loss.item():.4f}")
+            mid_epoch = progress.step_in_epoch < steps_per_epoch  # (the epoch end saves anyway)
+            if train_cfg.save_every and progress.step % train_cfg.save_every == 0 and mid_epoch:
+                save(progress)
         estimator.eval()
         with torch.no_grad():
             val_loss = sum(
                 window_loss(estimator, *sets["val"].batch(rows, estimator)).item() * len(rows)
                 for rows in val_rows.split(4096)
             ) / len(val_rows)
-        train_loss = running / steps_per_epoch
-        logger.log_scalar("val/loss", val_loss, step=step)
-        history.append({"epoch": epoch + 1, "train_loss": train_loss, "val_loss": val_loss})
+        train_loss = progress.running / steps_per_epoch
+        logger.log_scalar("val/loss", val_loss, step=progress.step)
+        progress.history.append({"epoch": epoch + 1, "train_loss": train_loss, "val_loss": val_loss})
         log.info("epoch %d: train loss %.5f, val loss %.5f", epoch + 1, train_loss, val_loss)
-        if val_loss < best:
-            best = val_loss
+        if val_loss < progress.best:
+            progress.best = val_loss
             estimator.save(checkpoint, epoch=epoch + 1, val_loss=val_loss, experiment=cfg.name, seed=cfg.seed)
+        progress.epoch, progress.step_in_epoch, progress.order, progress.running = epoch + 1, 0, None, 0.0
+        if train_cfg.save_every:
+            save(progress)  # after the best checkpoint: a resumed run never misses it
 
     if train_cfg.checkpoint:
         Path(train_cfg.checkpoint).parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(checkpoint, train_cfg.checkpoint)
-    plot_learning_curve(history, run.path("figures", "learning_curve.png"))
+    plot_learning_curve(progress.history, run.path("figures", "learning_curve.png"))
     run.artifacts["estimator_checkpoint"] = str(checkpoint)
     run.record({
         "estimator_training": {
-            "history": history,
-            "best_val_loss": best,
+            "history": progress.history,
+            "best_val_loss": progress.best,
             "train_windows": len(sets["train"]),
             "seconds": time.perf_counter() - start,
             "checkpoint": str(checkpoint),
+            **({"resumed_from_step": resumed_from} if resumed_from is not None else {}),
         }
     })
 
