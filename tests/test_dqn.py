@@ -11,6 +11,7 @@ from omegaconf import OmegaConf
 from tensordict import TensorDict
 
 from phase_rl.envs import make_env
+from phase_rl.envs.kuramoto import build_adjacency
 from phase_rl.errors import CheckpointError, PhaseRLError
 from phase_rl.modules.qnet import load_agent, make_qvalue_actor, read_checkpoint, save_agent, shipped_checkpoint
 from phase_rl.run import Run
@@ -263,7 +264,8 @@ def test_baselines_on_the_same_seed():
     assert baseline_env_config(env_cfg, "kuramoto").agent_coupled
     # no_agent: the others do not feel the agent, r is theirs only
     a = torch.tensor(baseline_env_config(env_cfg, "no_agent").adjacency)
-    assert (a[-1] == 0).all() and (a[:, -1] == 0).all() and a[:7, :7].sum() == 42
+    assert (a[-1] == 0).all() and (a[:, -1] == 0).all()
+    assert torch.equal(a[:7, :7], build_adjacency(env_cfg.adjacency, 8)[:7, :7].to(a.dtype))  # the others' graph kept
     r7 = time_averaged_r(trajectories["no_agent"], others_only=True)
     assert torch.allclose(r7, order_parameter(trajectories["no_agent"]["next", "phase"][..., :7]).mean(-1))
     # phase locking moves the agent's frequency
