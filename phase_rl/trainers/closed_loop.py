@@ -31,14 +31,17 @@ PAPER = {
 
 
 def with_transforms(cfg: DictConfig, run: Run, env_cfg: DictConfig, transforms: str) -> DictConfig:
-    """``cfg`` with ``env_cfg`` as its env and ``conf/transforms/<transforms>.yaml`` as its chain.
+    """``cfg`` with ``env_cfg`` as its env and the chain ``transforms``: the run's own
+    ``transforms`` (overrides included) if it is that chain, else ``conf/transforms/<transforms>.yaml``.
 
     The estimator is ``transforms.checkpoint``, else the one this run trained, else the shipped one.
     """
     from phase_rl.train import CONF_DIR
 
     out = _with_env(cfg, env_cfg)
-    out.transforms = OmegaConf.merge(out.transforms, OmegaConf.load(Path(CONF_DIR) / "transforms" / f"{transforms}.yaml"))
+    if out.transforms.name != transforms:
+        chain = OmegaConf.load(Path(CONF_DIR) / "transforms" / f"{transforms}.yaml")
+        out.transforms = OmegaConf.merge(out.transforms, chain)
     if out.transforms.checkpoint is None:
         out.transforms.checkpoint = run.artifacts.get("estimator_checkpoint")
     return out
