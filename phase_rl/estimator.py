@@ -86,9 +86,8 @@ def estimator_step(
     (False while extrapolating through a gap) ``[N]``, and the new state.
     """
     cfg = estimator.config
-    raw, valid, feature_state = feature_step(state.features, calibrated.to(DTYPE), estimator.rate, cfg.features)
-    reference = estimator.reference(raw)
-    features = estimator.normalise(raw)
+    features, valid, feature_state = feature_step(state.features, calibrated.to(DTYPE), estimator.rate, cfg.features)
+    features = estimator.normalise(features)
     run = torch.where(valid, state.run + 1, torch.zeros_like(state.run))
     ready = valid & (run >= cfg.window)
     hidden, cell = state.hidden, state.cell
@@ -96,9 +95,7 @@ def estimator_step(
         restart = (run == 1).view(1, -1, 1)
         h0 = torch.where(restart, torch.zeros_like(hidden), hidden)
         c0 = torch.where(restart, torch.zeros_like(cell), cell)
-        output, (h1, c1) = estimator.network(
-            features.unsqueeze(1), (h0, c0), None if reference is None else reference.unsqueeze(1)
-        )
+        output, (h1, c1) = estimator.network(features.unsqueeze(1), (h0, c0))
         keep = valid.view(1, -1, 1)
         hidden, cell = torch.where(keep, h1, hidden), torch.where(keep, c1, cell)
         window = state.window
@@ -106,7 +103,7 @@ def estimator_step(
     else:
         shifted = torch.cat([state.window[:, 1:], features.unsqueeze(1)], 1)
         window = torch.where(valid.view(-1, 1, 1), shifted, state.window)
-        sincos = estimator.network.window_output(window, reference)
+        sincos = estimator.network.window_output(window)
     network_phase = sincos_to_phase(sincos)
 
     alpha = 1.0 - math.exp(-1.0 / (FREQUENCY_TIME_CONSTANT_S * estimator.rate))

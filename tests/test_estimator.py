@@ -1,7 +1,5 @@
 """The streaming estimator: one code path for training windows, evaluation and `.step`."""
 
-import math
-
 import numpy as np
 import pytest
 import torch
@@ -12,14 +10,11 @@ from phase_rl.estimator import OnlinePhaseEstimator, calibrate, estimate_offline
 from phase_rl.modules.config import EstimatorConfig
 from phase_rl.modules.estimator import TrainedEstimator, sincos_to_phase
 from phase_rl.signal.features import FeatureConfig, Normaliser
-from phase_rl.trainers.supervised import WindowSet
 
 
-def untrained(streaming=False, scale="adaptive", window=10, seed=0, head="direct"):
+def untrained(streaming=False, scale="adaptive", window=10, seed=0):
     torch.manual_seed(seed)
-    config = EstimatorConfig(
-        window=window, hidden_size=16, streaming=streaming, head=head, features=FeatureConfig(scale=scale)
-    )
+    config = EstimatorConfig(window=window, hidden_size=16, streaming=streaming, features=FeatureConfig(scale=scale))
     normaliser = Normaliser(low=-torch.full((6,), 2.0), high=torch.full((6,), 2.0))
     return TrainedEstimator(config, normaliser, rate=100.0).eval()
 
@@ -42,38 +37,19 @@ def test_step_by_step_equals_offline_evaluation(make_oscillation, streaming, sam
     assert not measured[1, 400:430].any() and measured[1, 460:].all()
 
 
-@pytest.mark.parametrize("head", ["direct", "portrait_residual"])
-def test_training_windows_are_what_the_stream_sees(make_oscillation, head):
-    """The windows (and reference angles) the trainer gathers give the phases the streaming step outputs."""
-    estimator = untrained(head=head)
+def test_training_windows_are_what_the_stream_sees(make_oscillation):
+    """The windows the trainer gathers give the phases the streaming step outputs."""
+    estimator = untrained()
     positions = torch.from_numpy(np.stack([make_oscillation(seed=s) for s in range(2)]))
     calibrated, frame = calibrate(positions, None)
     raw, valid = trajectory_features(calibrated, estimator.rate, estimator.config.features, frame)
-    windows = WindowSet(raw, valid, torch.zeros(valid.shape), estimator.config.window)
+    index = window_indices(valid, torch.zeros(valid.shape), estimator.config.window)
     with torch.no_grad():
-        inputs, _, reference = windows.batch(torch.arange(len(windows)), estimator)
-        from_windows = sincos_to_phase(estimator.network.window_output(inputs, reference))
-    assert (reference is None) == (head == "direct")
+        windows = estimator.normalise(gather_windows(raw, index, estimator.config.window))
+        from_windows = sincos_to_phase(estimator.network.window_output(windows))
     streamed, measured = stream_phases(estimator, calibrated, frame)
-    index = windows.index
     assert measured[index[:, 0], index[:, 1]].all()
-    torch.testing.assert_close(from_windows, streamed[index[:, 0], index[:, 1]], atol=1e-5, rtol=0)
-
-
-def test_portrait_residual_head_with_no_correction_is_the_phase_portrait():
-    """Zero correction (outputs (0, 1)): the phase is the portrait angle, exact on a sinusoid."""
-    estimator = untrained(streaming=True, head="portrait_residual")
-    with torch.no_grad():
-        estimator.network.head.weight.zero_()
-        estimator.network.head.bias.copy_(torch.tensor([0.0, 1.0]))
-    t = torch.arange(1500, dtype=torch.float64) / 100
-    theta = 2 * math.pi * 0.7 * t
-    positions = torch.stack([0.3 + 0.1 * torch.cos(theta), 0.2 + 0.02 * torch.sin(theta), 0.8 + 0 * t], -1)[None]
-    phases, _ = estimate_offline(estimator, positions, None)
-    error = torch.angle(torch.exp(1j * (phases[0, 900:].double() - theta[900:])))
-    assert error.abs().max() < 0.03  # the backward-difference velocity lags half a sample: 0.022 rad at 0.7 Hz
-    with pytest.raises(ValueError, match="portrait_residual"):
-        untrained(scale="none", head="portrait_residual")
+    torch.testing.assert_close(from_windows, streamed[index[:, 0], index[:, 1]], atol=1e-6, rtol=0)
 
 
 def test_estimate_resamples_other_rates(make_oscillation):

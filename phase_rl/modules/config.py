@@ -16,7 +16,4 @@ class EstimatorConfig:
     num_layers: int = 1
     dropout: float = 0.2
     streaming: bool = False  # carry the LSTM state sample to sample instead of re-reading a window
-    # "direct": the outputs are (sin, cos) of the phase (the paper); "portrait_residual": they are
-    # (sin, cos) of a correction added to the phase-portrait angle of the features (adaptive features only)
-    head: str = "direct"
     features: FeatureConfig = field(default_factory=FeatureConfig)

@@ -17,29 +17,15 @@ from torch import nn
 
 from phase_rl.errors import CheckpointError
 from phase_rl.modules.config import EstimatorConfig
-from phase_rl.signal.features import FEATURE_DIM, FeatureConfig, Normaliser, portrait_angle
+from phase_rl.signal.features import FEATURE_DIM, FeatureConfig, Normaliser
 
 CHECKPOINT_KIND = "phase_rl.estimator"
 CHECKPOINT_VERSION = 1
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parent.parent / "checkpoints" / "estimator.pt"
 
 
-HEADS = ("direct", "portrait_residual")
-
-
-def rotate_sincos(sincos: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
-    """(sin, cos) ``[..., 2]`` of delta -> (sin, cos) of delta + ``angle [...]`` (a rotation: lengths kept)."""
-    s, c = sincos[..., 0], sincos[..., 1]
-    sin_a, cos_a = torch.sin(angle), torch.cos(angle)
-    return torch.stack([s * cos_a + c * sin_a, c * cos_a - s * sin_a], -1)
-
-
 class PhaseLSTM(nn.Module):
-    """LSTM -> dropout -> Linear(2): features ``[N, L, 6]`` -> (sin, cos) ``[N, L, 2]``.
-
-    With a ``reference`` angle (the ``portrait_residual`` head) the two outputs are those of a
-    correction, and the result is rotated by the reference: (sin, cos) of reference + correction.
-    """
+    """LSTM -> dropout -> Linear(2): features ``[N, L, 6]`` -> (sin, cos) ``[N, L, 2]``."""
 
     def __init__(self, hidden_size: int = 128, num_layers: int = 1, dropout: float = 0.2):
         super().__init__()
@@ -49,17 +35,15 @@ class PhaseLSTM(nn.Module):
         self.dropout = nn.Dropout(dropout)
         self.head = nn.Linear(hidden_size, 2)
 
-    def forward(self, features: torch.Tensor, state=None, reference: torch.Tensor | None = None):
-        """All outputs ``[N, L, 2]`` of a sequence (``reference [N, L]``), and the final LSTM state."""
+    def forward(self, features: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor] | None = None):
+        """All outputs ``[N, L, 2]`` of a sequence, and the final LSTM state."""
         output, state = self.lstm(features, state)
-        sincos = self.head(self.dropout(output))
-        return (sincos if reference is None else rotate_sincos(sincos, reference)), state
+        return self.head(self.dropout(output)), state
 
-    def window_output(self, windows: torch.Tensor, reference: torch.Tensor | None = None) -> torch.Tensor:
-        """(sin, cos) ``[N, 2]`` at the last sample of each window ``[N, w, 6]`` (``reference [N]``)."""
+    def window_output(self, windows: torch.Tensor) -> torch.Tensor:
+        """(sin, cos) ``[N, 2]`` at the last sample of each window ``[N, w, 6]``."""
         output, _ = self.lstm(windows)
-        sincos = self.head(self.dropout(output[:, -1]))
-        return sincos if reference is None else rotate_sincos(sincos, reference)
+        return self.head(self.dropout(output[:, -1]))
 
 
 def sincos_to_phase(sincos: torch.Tensor) -> torch.Tensor:
@@ -86,10 +70,6 @@ class TrainedEstimator(nn.Module):
 
     def __init__(self, config: EstimatorConfig, normaliser: Normaliser, rate: float):
         super().__init__()
-        if config.head not in HEADS:
-            raise ValueError(f"model.head must be one of {HEADS}, got {config.head!r}")
-        if config.head == "portrait_residual" and config.features.scale != "adaptive":
-            raise ValueError("model.head=portrait_residual needs model.features.scale=adaptive (amplitude-scaled features)")
         self.config = config
         self.normaliser = normaliser
         self.rate = float(rate)
@@ -98,11 +78,6 @@ class TrainedEstimator(nn.Module):
     def normalise(self, features: torch.Tensor) -> torch.Tensor:
         """Network input from raw features (invalid entries are zeroed, then min-max scaled)."""
         return self.normaliser(torch.nan_to_num(features))
-
-    def reference(self, features: torch.Tensor) -> torch.Tensor | None:
-        """The angle the network's output is rotated by, from raw features ``[..., 6]``: the
-        phase-portrait angle for the ``portrait_residual`` head, None for ``direct``."""
-        return portrait_angle(features) if self.config.head == "portrait_residual" else None
 
     def save(self, path: Path, **info) -> None:
         """Write the checkpoint atomically (temporary file, then rename)."""

@@ -170,15 +170,6 @@ def feature_step(
     return features, valid, new_state
 
 
-def portrait_angle(features: torch.Tensor) -> torch.Tensor:
-    """The phase-portrait angle ``atan2(-v, x)`` of adaptive features ``[..., 6]`` along the running
-    axis (position and velocity over their amplitudes); 0 where the features are invalid (NaN).
-
-    The reference the ``portrait_residual`` network head corrects (phase_rl.modules.estimator).
-    """
-    return torch.nan_to_num(torch.atan2(-features[..., 3], features[..., 0]))
-
-
 def features_offline(
     positions: torch.Tensor, rate: float, config: FeatureConfig, frame: torch.Tensor | None = None
 ) -> tuple[torch.Tensor, torch.Tensor]:

@@ -72,29 +72,24 @@ class WindowSet:
     def __len__(self) -> int:
         return len(self.index)
 
-    def batch(self, rows: torch.Tensor, estimator: TrainedEstimator):
-        """Network input windows, (sin, cos) targets and the head's reference angles (or None)."""
+    def batch(self, rows: torch.Tensor, estimator: TrainedEstimator) -> tuple[torch.Tensor, torch.Tensor]:
         index = self.index[rows]
-        raw = gather_windows(self.features, index, self.length)
-        windows, reference = estimator.normalise(raw), estimator.reference(raw)
+        windows = estimator.normalise(gather_windows(self.features, index, self.length))
         if estimator.config.streaming:
             labels = self.labels[index[:, :1], index[:, 1:] + torch.arange(-self.length + 1, 1)]
         else:
             labels = self.labels[index[:, 0], index[:, 1]]
-            reference = None if reference is None else reference[:, -1]
         target = torch.stack([torch.sin(labels), torch.cos(labels)], -1).float()
-        return windows, target, reference
+        return windows, target
 
 
-def window_loss(
-    estimator: TrainedEstimator, windows: torch.Tensor, target: torch.Tensor, reference: torch.Tensor | None = None
-) -> torch.Tensor:
+def window_loss(estimator: TrainedEstimator, windows: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """MSE on (sin, cos); in streaming mode over a sequence, after ``w`` samples of warm-up."""
     if estimator.config.streaming:
-        output, _ = estimator.network(windows, None, reference)
+        output, _ = estimator.network(windows)
         warmup = estimator.config.window
         return torch.nn.functional.mse_loss(output[:, warmup:], target[:, warmup:])
-    return torch.nn.functional.mse_loss(estimator.network.window_output(windows, reference), target)
+    return torch.nn.functional.mse_loss(estimator.network.window_output(windows), target)
 
 
 def build_window_sets(cfg: DictConfig) -> tuple[dict[str, WindowSet], Normaliser, float]:
