@@ -88,13 +88,12 @@ def estimator_step(
     cfg = estimator.config
     features, valid, feature_state = feature_step(state.features, calibrated.to(DTYPE), estimator.rate, cfg.features)
     features = estimator.normalise(features)
-    run = torch.where(valid, state.run + 1, torch.zeros_like(state.run))
+    run = (state.run + 1).masked_fill(~valid, 0)
     ready = valid & (run >= cfg.window)
     hidden, cell = state.hidden, state.cell
     if cfg.streaming:
         restart = (run == 1).view(1, -1, 1)
-        h0 = torch.where(restart, torch.zeros_like(hidden), hidden)
-        c0 = torch.where(restart, torch.zeros_like(cell), cell)
+        h0, c0 = hidden.masked_fill(restart, 0.0), cell.masked_fill(restart, 0.0)
         output, (h1, c1) = estimator.network(features.unsqueeze(1), (h0, c0))
         keep = valid.view(1, -1, 1)
         hidden, cell = torch.where(keep, h1, hidden), torch.where(keep, c1, cell)
@@ -111,7 +110,7 @@ def estimator_step(
     both = ready & state.measured
     smoothed = torch.where(torch.isnan(state.increment), step, state.increment + alpha * (step - state.increment))
     increment = torch.where(both, smoothed, state.increment)
-    extrapolated = wrap(state.phase + torch.nan_to_num(state.increment))
+    extrapolated = wrap(state.phase + state.increment.masked_fill(torch.isnan(state.increment), 0.0))
     phase = torch.where(ready, network_phase, extrapolated)
 
     new_state = StreamState(feature_state, window, run, hidden, cell, phase, increment, ready)

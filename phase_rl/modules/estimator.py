@@ -77,7 +77,7 @@ class TrainedEstimator(nn.Module):
 
     def normalise(self, features: torch.Tensor) -> torch.Tensor:
         """Network input from raw features (invalid entries are zeroed, then min-max scaled)."""
-        return self.normaliser(torch.nan_to_num(features))
+        return self.normaliser(features.masked_fill(torch.isnan(features), 0.0))
 
     def save(self, path: Path, **info) -> None:
         """Write the checkpoint atomically (temporary file, then rename)."""

@@ -10,7 +10,7 @@ import torch
 def wrap(phase: torch.Tensor) -> torch.Tensor:
     """Wrap radians to (-pi, pi]."""
     wrapped = torch.remainder(phase + math.pi, 2 * math.pi) - math.pi
-    return torch.where(wrapped == -math.pi, torch.full_like(wrapped, math.pi), wrapped)
+    return wrapped.masked_fill(wrapped == -math.pi, math.pi)
 
 
 def circular_error(estimate: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

@@ -130,7 +130,7 @@ def feature_step(
     valid = seen & has_previous
     new_state = FeatureState(
         last_position=torch.where(seen.unsqueeze(-1), position, state.last_position),
-        gap=torch.where(seen, torch.ones_like(state.gap), torch.where(has_previous, state.gap + 1, state.gap)),
+        gap=torch.where(has_previous, state.gap + 1, state.gap).masked_fill(seen, 1),
         frame=state.frame,
         centre=state.centre,
         centre2=state.centre2,
@@ -150,7 +150,7 @@ def feature_step(
         centre2 = state.centre2 + seen_w * (centre - state.centre2)
         offset = safe - centre2
         mean_square = state.mean_square + seen_w[..., 0] * ((offset**2).sum(-1) - state.mean_square)
-        safe_velocity = torch.nan_to_num(velocity)
+        safe_velocity = velocity.masked_fill(torch.isnan(velocity), 0.0)
         velocity_square = state.velocity_square + valid_w * ((safe_velocity**2).sum(-1) - state.velocity_square)
         new_state.centre, new_state.centre2 = centre, centre2
         new_state.mean_square, new_state.velocity_square = mean_square, velocity_square
@@ -166,7 +166,7 @@ def feature_step(
         amplitude = torch.sqrt(2 * mean_square).unsqueeze(-1)
         velocity_amplitude = torch.sqrt(2 * velocity_square).unsqueeze(-1)
         features = torch.cat([offset / amplitude, velocity / velocity_amplitude], -1)
-    features = torch.where(valid.unsqueeze(-1), features, torch.full_like(features, float("nan")))
+    features = features.masked_fill(~valid.unsqueeze(-1), float("nan"))
     return features, valid, new_state
 
 
