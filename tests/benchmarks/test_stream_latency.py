@@ -81,13 +81,18 @@ def _stats(benchmark, label: str) -> tuple[float, float]:
     return median, p99
 
 
-def test_baseline_bare_step_24(benchmark):
+def _warmed_up_estimator():
+    """The shipped estimator past its warm-up on N markers, and the samples that follow (metres)."""
     online = OnlinePhaseEstimator.from_checkpoint(calibration_samples=CALIBRATION)
     online.reset(N)
     positions = mocap_mm(2000).astype(np.float64).reshape(-1, N, 3) * 1e-3
     for sample in positions[:100]:
         online.step(sample)
-    samples = iter(np.tile(positions[100:], (50, 1, 1)))
+    return online, iter(np.tile(positions[100:], (50, 1, 1)))
+
+
+def test_baseline_bare_step_24(benchmark):
+    online, samples = _warmed_up_estimator()
     benchmark.pedantic(lambda: online.step(next(samples)), rounds=3000, warmup_rounds=100)
     _stats(benchmark, f"baseline: bare OnlinePhaseEstimator.step, {N} markers")
 
@@ -95,12 +100,7 @@ def test_baseline_bare_step_24(benchmark):
 def test_baseline_bare_step_24_paced_100hz(benchmark):
     """The same step, called every 10 ms as a live stream calls it: caches and clocks are cold
     after each pause, so this, not the back-to-back number, is what the stream loop can reach."""
-    online = OnlinePhaseEstimator.from_checkpoint(calibration_samples=CALIBRATION)
-    online.reset(N)
-    positions = mocap_mm(2000).astype(np.float64).reshape(-1, N, 3) * 1e-3
-    for sample in positions[:100]:
-        online.step(sample)
-    samples = iter(np.tile(positions[100:], (50, 1, 1)))
+    online, samples = _warmed_up_estimator()
     benchmark.pedantic(lambda: online.step(next(samples)), setup=lambda: time.sleep(1 / RATE), rounds=1000)
     _stats(benchmark, f"baseline: bare OnlinePhaseEstimator.step, {N} markers, one call every {1e3 / RATE:g} ms")
 
