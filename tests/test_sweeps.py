@@ -15,6 +15,7 @@ import pytest
 from omegaconf import OmegaConf
 
 from phase_rl import report as report_module
+from phase_rl.train import STAGES
 
 # ci_smoke (tiny data, 1 epoch) made as small as it goes, and its estimator stages only (the
 # whole pipeline is tests/test_cli.py's): every job still trains and evaluates an estimator.
@@ -160,8 +161,7 @@ def test_a_failing_job_is_reported_and_the_sweep_goes_on(tmp_path):
     assert result.returncode == 0, result.stderr[-3000:]
     failures = [line for line in result.stderr.splitlines() if " failed: " in line]
     assert failures == [
-        "job 0 (stages=[typo] progress=False) failed: stages: unknown stage 'typo'; "
-        "known: estimator, estimator_eval, dqn, dqn_eval, closed_loop"
+        "job 0 (stages=[typo] progress=False) failed: stages: unknown stage 'typo'; known: " + ", ".join(STAGES)
     ]
     assert "Traceback" not in result.stderr
     failed, finished = job_dirs(tmp_path)
