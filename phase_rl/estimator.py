@@ -12,6 +12,7 @@ before the first estimate (warm-up) it is NaN.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, fields
 
@@ -117,6 +118,21 @@ def estimator_step(
     return phase, ready, new_state
 
 
+def step_function(estimator: TrainedEstimator, backend: str = "torch"):
+    """:func:`estimator_step` of ``estimator``, run by ``backend``: ``torch`` (eager, any device) or
+    ``onnxruntime`` (the step exported to ONNX once, a few seconds; CPU). Called as
+    ``step(state, calibrated) -> (phase, measured, state)``; the same phases to float tolerance."""
+    if backend == "torch":
+        return functools.partial(estimator_step, estimator)
+    if backend == "onnxruntime":
+        from phase_rl.export import OnnxStep, onnx_bytes
+
+        if next(estimator.parameters()).device.type != "cpu":
+            raise PhaseRLError("backend=onnxruntime runs on the CPU: load the estimator with device='cpu'")
+        return OnnxStep(onnx_bytes(estimator))
+    raise PhaseRLError(f"backend={backend}: not one of {', '.join(BACKENDS)}")
+
+
 def trajectory_features(
     calibrated: torch.Tensor, rate: float, config: FeatureConfig, frame: torch.Tensor | None = None
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -190,18 +206,10 @@ class OnlinePhaseEstimator:
     def __init__(self, estimator: TrainedEstimator, calibration_samples: int = 200, backend: str = "torch"):
         if calibration_samples < 2:
             raise PhaseRLError(f"calibration.samples must be >= 2, got {calibration_samples}")
-        if backend not in BACKENDS:
-            raise PhaseRLError(f"backend={backend}: not one of {', '.join(BACKENDS)}")
         self.estimator = estimator
         self.calibration_samples = int(calibration_samples)
         self.backend = backend
-        self._onnx = None
-        if backend == "onnxruntime":  # the same step, exported once (a few seconds), run by onnxruntime
-            from phase_rl.export import OnnxStep, onnx_bytes
-
-            if self.device.type != "cpu":
-                raise PhaseRLError("backend=onnxruntime runs on the CPU: load the estimator with device='cpu'")
-            self._onnx = OnnxStep(onnx_bytes(estimator))
+        self._step = step_function(estimator, backend)
         self.reset(1)
 
     @classmethod
@@ -241,8 +249,6 @@ class OnlinePhaseEstimator:
     def step(self, positions) -> np.ndarray | torch.Tensor:
         """Phases ``[n]`` for the next sample ``positions [n, 3]`` (metres; NaN = occluded)."""
         as_numpy = not isinstance(positions, torch.Tensor)
-        if self._onnx is not None and self._calibration is not None:
-            return self._onnx_step(positions, as_numpy)
         sample = torch.as_tensor(np.asarray(positions) if as_numpy else positions, dtype=torch.float64, device=self.device)
         if sample.shape != (self.n, 3):
             raise PhaseRLError(f"step: positions must be [{self.n}, 3] (after reset({self.n})), got {list(sample.shape)}")
@@ -254,24 +260,8 @@ class OnlinePhaseEstimator:
             self._calibration = Calibration.fit(torch.stack(self._buffer, 1))
             self._state.features.frame = self._calibration.rotation.to(DTYPE)
             self._buffer = []
-            if self._onnx is not None:
-                from phase_rl.export import state_tensors
-
-                self._state = [t.numpy() for t in state_tensors(self._state)]
-                return self._onnx_step(sample.numpy(), as_numpy)
-        phase, self.measured, self._state = estimator_step(self.estimator, self._state, self._calibration.apply(sample))
+        phase, self.measured, self._state = self._step(self._state, self._calibration.apply(sample))
         return phase.cpu().numpy() if as_numpy else phase
-
-    def _onnx_step(self, positions, as_numpy: bool) -> np.ndarray | torch.Tensor:
-        """``step`` after calibration with the onnxruntime backend: numpy only, no torch op."""
-        sample = np.asarray(positions.cpu() if isinstance(positions, torch.Tensor) else positions, dtype=np.float64)
-        if sample.shape != (self.n, 3):
-            raise PhaseRLError(f"step: positions must be [{self.n}, 3] (after reset({self.n})), got {list(sample.shape)}")
-        centre, rotation = self._calibration.centre.numpy(), self._calibration.rotation.numpy()
-        calibrated = ((sample - centre)[:, None, :] @ rotation.transpose(0, 2, 1))[:, 0]  # Calibration.apply
-        phase, measured, self._state = self._onnx(self._state, calibrated)
-        self.measured = torch.from_numpy(measured)
-        return phase if as_numpy else torch.from_numpy(phase)
 
     def estimate(self, trajectory: Trajectory | np.ndarray, rate: float | None = None) -> np.ndarray:
         """Causal phases ``[T]`` of a whole trajectory (resampled to the model's rate and back).

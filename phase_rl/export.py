@@ -139,10 +139,8 @@ def _json_values(tensor: torch.Tensor):
 
 
 class OnnxStep:
-    """One estimator step through onnxruntime (one thread): ``(state, calibrated) -> (phase, measured, state)``.
-
-    The state is the list of numpy arrays of :data:`STATE_NAMES`.
-    """
+    """:func:`estimator_step` through onnxruntime (one thread), called like it:
+    ``step(state, calibrated [N, 3]) -> (phase [N], measured [N], new state)`` on CPU tensors."""
 
     def __init__(self, model: bytes | str | Path):
         try:
@@ -158,13 +156,10 @@ class OnnxStep:
         self._inputs = input_names()
         self._outputs = output_names()
 
-    def initial(self, estimator: TrainedEstimator, n: int) -> list[np.ndarray]:
-        return [t.numpy() for t in state_tensors(StreamState.initial(estimator, n, "cpu"))]
-
-    def __call__(self, state: list[np.ndarray], calibrated: np.ndarray):
-        feed = dict(zip(self._inputs, [np.ascontiguousarray(calibrated, dtype=np.float32), *state]))
-        phase, measured, *new_state = self.session.run(self._outputs, feed)
-        return phase, measured, new_state
+    def __call__(self, state: StreamState, calibrated: torch.Tensor):
+        arrays = [calibrated.to(torch.float32).numpy()] + [t.numpy() for t in state_tensors(state)]  # no copies
+        phase, measured, *new_state = (torch.from_numpy(a) for a in self.session.run(self._outputs, dict(zip(self._inputs, arrays))))
+        return phase, measured, state_from_tensors(new_state)
 
 
 @dataclass

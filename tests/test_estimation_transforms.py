@@ -1,5 +1,6 @@
 """The closed-loop chain MotionSynthesis -> CalibrationBuffer -> PhaseEstimator inside the env."""
 
+import pytest
 import torch
 from torchrl.envs import Compose, TransformedEnv, check_env_specs
 
@@ -15,12 +16,12 @@ GROUP1 = dict(natural_frequencies=[4.2568, 4.3143, 4.6691, 4.2951, 4.3623, 2.943
 ALPHA, BETA = torch.tensor([0.0, 0.0, 1.2]), torch.tensor([0.15, 0.03, 0.0])
 
 
-def chain_env(batch, estimator, samples=3, streaming=False):
+def chain_env(batch, estimator, samples=3, backend="torch"):
     base = KuramotoEnv(batch_size=[batch], seed=3, **GROUP1)
     chain = Compose(
         MotionSynthesis(ALPHA, BETA, noise_m=0.001, seed=1),
         CalibrationBuffer(samples),
-        PhaseEstimator(estimator),
+        PhaseEstimator(estimator, backend=backend),
         SyncObservation(phase_key="phase_est"),
     )
     return TransformedEnv(base, chain)
@@ -36,9 +37,12 @@ def test_specs_of_the_full_chain():
         check_env_specs(chain_env(batch, untrained()))
 
 
-def test_phase_estimator_in_the_env_equals_the_offline_evaluation():
+@pytest.mark.parametrize("backend", ["torch", "onnxruntime"])
+def test_phase_estimator_in_the_env_equals_the_offline_evaluation(backend):
+    if backend == "onnxruntime":
+        pytest.importorskip("onnxruntime")
     estimator = untrained()
-    env = chain_env(2, estimator, samples=3)
+    env = chain_env(2, estimator, samples=3, backend=backend)
     td = env.rollout(150)
     positions = sequence(td, "position")  # [B, T, M, 3]
     b, t, m, _ = positions.shape

@@ -21,7 +21,7 @@ from torchrl.data import Binary, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from phase_rl.errors import PhaseRLError
-from phase_rl.estimator import StreamState, estimator_step
+from phase_rl.estimator import StreamState, step_function
 from phase_rl.modules.estimator import TrainedEstimator
 from phase_rl.signal.calibration import Calibration
 from phase_rl.signal.motion import motion_from_phase, reference_parameters
@@ -163,9 +163,10 @@ class PhaseEstimator(_PerSampleTransform):
     """
 
     def __init__(self, estimator: TrainedEstimator, in_key: str = "position_cal", out_key: str = "phase_est",
-                 rotation_key: str = "calibration_rotation"):
+                 rotation_key: str = "calibration_rotation", backend: str = "torch"):
         super().__init__(in_keys=[in_key, rotation_key], out_keys=[out_key, f"{out_key}_valid"])
         self.estimator = estimator.eval()
+        self.step = step_function(self.estimator, backend)  # estimator_step, eager or through onnxruntime
         self.state: StreamState | None = None
 
     def reset_state(self, mask: torch.Tensor, tensordict: TensorDictBase) -> None:
@@ -183,7 +184,7 @@ class PhaseEstimator(_PerSampleTransform):
         if self.state is None:
             self.reset_state(reset_mask(None, tensordict.batch_size, tensordict.device), tensordict)
         self.state.features.frame = tensordict.get(self.in_keys[1]).reshape(-1, 3, 3)
-        phase, _, state = estimator_step(self.estimator, self.state, calibrated.reshape(-1, 3))
+        phase, _, state = self.step(self.state, calibrated.reshape(-1, 3))
         if rows is None:
             self.state = state
         else:
@@ -234,5 +235,5 @@ def estimation_transforms(cfg: DictConfig) -> list[Transform]:
     return [
         MotionSynthesis(alpha, beta, motion.noise * NOISE_UNITS[motion.noise_unit], seed=cfg.seed),
         CalibrationBuffer(cfg.transforms.calibration_samples),
-        PhaseEstimator(estimator),
+        PhaseEstimator(estimator, backend=cfg.transforms.backend),
     ]

@@ -76,7 +76,7 @@ def test_online_step_8_trajectories_onnxruntime(benchmark):
     print(f"\nOnlinePhaseEstimator.step, {N} trajectories, backend=onnxruntime: {median:.1f} us median, {p99:.1f} us p99")
 
 
-def _closed_loop_env(batch: int):
+def _closed_loop_env(batch: int, backend: str = "torch"):
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
@@ -86,16 +86,20 @@ def _closed_loop_env(batch: int):
 
     GlobalHydra.instance().clear()
     with initialize_config_dir(CONF_DIR, version_base="1.3"):
-        cfg = compose("config", overrides=["transforms=estimated_phase", "data=tiny", "transforms.motion.reference=test:0"])
+        cfg = compose("config", overrides=["transforms=estimated_phase", "data=tiny", "transforms.motion.reference=test:0",
+                                           f"transforms.backend={backend}"])
     return cfg, make_env(cfg, batch_size=[batch])
 
 
-def test_one_decision_b1_m8(benchmark):
+@pytest.mark.parametrize("backend", ["torch", "onnxruntime"])
+def test_one_decision_b1_m8(benchmark, backend):
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     from phase_rl.modules.qnet import load_agent, shipped_checkpoint
 
-    cfg, env = _closed_loop_env(1)
+    if backend == "onnxruntime":
+        pytest.importorskip("onnxruntime")
+    cfg, env = _closed_loop_env(1, backend)
     actor = load_agent(shipped_checkpoint("group1"), actions=cfg.env.actions)
     td = env.reset()
     for _ in range(20):
@@ -110,7 +114,8 @@ def test_one_decision_b1_m8(benchmark):
     median = _median_us(benchmark)
     p99 = float(np.percentile(benchmark.stats.stats.data, 99)) * 1e6
     benchmark.extra_info["p99_us"] = p99
-    print(f"\none decision (env step + synthesis + calibration + LSTM + DQN), B=1, M=8: {median:.1f} us median, {p99:.1f} us p99")
+    print(f"\none decision (env step + synthesis + calibration + LSTM + DQN), B=1, M=8, backend={backend}: "
+          f"{median:.1f} us median, {p99:.1f} us p99")
 
 
 def test_env_with_full_chain_b256(benchmark):
