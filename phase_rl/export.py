@@ -127,7 +127,7 @@ def interface(estimator: TrainedEstimator, fmt: str, checkpoint: str) -> dict:
              "dtype": str(t.dtype).removeprefix("torch.")}
             for name, t in zip(STATE_NAMES, initial)
         ],
-        "outputs": ["phase", "measured"] + [f"next_state_{name}" for name in STATE_NAMES],
+        "outputs": output_names(),
         # null stands for NaN ("no phase yet"), which JSON cannot write
         "initial_state": {name: _json_values(t.squeeze(_batch_dim(name))) for name, t in zip(STATE_NAMES, initial)},
     }
