@@ -25,7 +25,6 @@ import warnings
 from dataclasses import dataclass, fields
 from pathlib import Path
 
-import numpy as np
 import torch
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
@@ -33,7 +32,7 @@ from omegaconf.errors import OmegaConfBaseException
 from phase_rl.errors import PhaseRLError, run_command
 from phase_rl.estimator import StreamState, estimator_step
 from phase_rl.modules.estimator import TrainedEstimator
-from phase_rl.run import atomic_write_text
+from phase_rl.run import atomic_write, atomic_write_text
 from phase_rl.signal.features import FeatureState
 
 log = logging.getLogger("phase_rl")
@@ -186,18 +185,14 @@ def export(cfg: ExportConfig) -> str:
     """Write the export and its interface JSON (both atomically); returns the summary line."""
     estimator = TrainedEstimator.load(cfg.checkpoint)
     output = Path(cfg.output)
-    output.parent.mkdir(parents=True, exist_ok=True)
-    tmp = output.with_name(f".{output.name}.tmp")
-    try:
-        if cfg.format == "onnx":
-            tmp.write_bytes(onnx_bytes(estimator))
-        else:
-            with warnings.catch_warnings():  # torch.jit is deprecated in favour of torch.export; libtorch still loads it
-                warnings.simplefilter("ignore", DeprecationWarning)
-                torch.jit.save(torchscript_module(estimator), str(tmp))
-        tmp.replace(output)
-    finally:
-        tmp.unlink(missing_ok=True)
+    if cfg.format == "onnx":
+        model = onnx_bytes(estimator)
+        atomic_write(output, lambda handle: handle.write(model))
+    else:
+        module = torchscript_module(estimator)
+        with warnings.catch_warnings():  # torch.jit is deprecated in favour of torch.export; libtorch still loads it
+            warnings.simplefilter("ignore", DeprecationWarning)
+            atomic_write(output, lambda handle: torch.jit.save(module, handle))
     spec = interface(estimator, cfg.format, cfg.checkpoint or "shipped")
     atomic_write_text(output.with_name(output.name + ".json"), json.dumps(spec, indent=2, allow_nan=False) + "\n")
     size = output.stat().st_size / 1024

@@ -27,10 +27,8 @@ import difflib
 import io
 import json
 import math
-import os
 import re
 import sys
-import tempfile
 from dataclasses import dataclass, field
 from fnmatch import fnmatchcase
 from pathlib import Path
@@ -40,7 +38,7 @@ from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from phase_rl.errors import PhaseRLError, run_command
-from phase_rl.run import atomic_write_text
+from phase_rl.run import atomic_write, atomic_write_text
 
 USAGE = "usage: python -m phase_rl.report DIR [metrics=a,b] [metric=NAME] [x=KEY] [plot=false]"
 OPTION = re.compile(r"[A-Za-z_][A-Za-z0-9_.]*=")
@@ -319,15 +317,10 @@ def plot_metric(root: Path, jobs: list[Job], keys: list[str], metric: str, x: st
     ax.grid(alpha=0.3)
     fig.tight_layout()
     path = root / f"report_{_safe(metric)}_vs_{_safe(x)}.png"
-    fd, tmp = tempfile.mkstemp(dir=root, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
     try:
-        fig.savefig(tmp, format="png", dpi=120)
-        os.replace(tmp, path)
+        return atomic_write(path, lambda handle: fig.savefig(handle, format="png", dpi=120))
     finally:
         plt.close(fig)
-        Path(tmp).unlink(missing_ok=True)
-    return path
 
 
 # --- the command -----------------------------------------------------------------------

@@ -17,8 +17,6 @@ import dataclasses
 import hashlib
 import json
 import math
-import os
-import tempfile
 import warnings
 from collections import Counter
 from pathlib import Path
@@ -30,6 +28,7 @@ from phase_rl.data import synthetic
 from phase_rl.data.config import DataConfig, SplitConfig, SyntheticConfig
 from phase_rl.data.trajectory import Trajectory
 from phase_rl.errors import PhaseRLError
+from phase_rl.run import atomic_write
 
 CACHE_FORMAT = 1
 
@@ -159,25 +158,12 @@ def _read_cache(path: Path, key: str) -> list[Trajectory] | None:
 
 
 def _write_cache(path: Path, trajectories: Sequence[Trajectory], key: str) -> None:
-    """Atomic: a temporary file in the same folder, then os.replace. Failure only warns."""
-    tmp = None
+    """Atomic (:func:`phase_rl.run.atomic_write`). Failure only warns."""
+    arrays = _pack(trajectories, key)
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}-", suffix=".tmp", dir=path.parent)
-        with os.fdopen(fd, "wb") as handle:
-            np.savez(handle, **_pack(trajectories, key))
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-        tmp = None
+        atomic_write(path, lambda handle: np.savez(handle, **arrays))
     except OSError as exc:
         warnings.warn(f"{path}: cannot write the synthetic cache ({exc}); continuing without it", stacklevel=3)
-    finally:
-        if tmp is not None:
-            try:
-                os.unlink(tmp)
-            except OSError:
-                pass
 
 
 def load_synthetic(cfg: SyntheticConfig, cache_dir: str | Path | None) -> list[Trajectory]:

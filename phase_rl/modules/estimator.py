@@ -17,6 +17,7 @@ from torch import nn
 
 from phase_rl.errors import CheckpointError
 from phase_rl.modules.config import EstimatorConfig
+from phase_rl.run import atomic_write
 from phase_rl.signal.features import FEATURE_DIM, FeatureConfig, Normaliser
 
 CHECKPOINT_KIND = "phase_rl.estimator"
@@ -81,8 +82,6 @@ class TrainedEstimator(nn.Module):
 
     def save(self, path: Path, **info) -> None:
         """Write the checkpoint atomically (temporary file, then rename)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         payload = {
             "kind": CHECKPOINT_KIND,
             "version": CHECKPOINT_VERSION,
@@ -92,9 +91,7 @@ class TrainedEstimator(nn.Module):
             "state_dict": self.network.state_dict(),
             "info": info,
         }
-        tmp = path.with_name(f".{path.name}.tmp")
-        torch.save(payload, tmp)
-        tmp.replace(path)
+        atomic_write(path, lambda handle: torch.save(payload, handle))
 
     @classmethod
     def load(cls, path: str | Path | None = None, device: str | torch.device = "cpu") -> "TrainedEstimator":

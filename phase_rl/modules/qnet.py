@@ -17,6 +17,7 @@ from torchrl.data import Categorical
 from torchrl.modules import MLP, QValueActor
 
 from phase_rl.errors import CheckpointError
+from phase_rl.run import atomic_write
 
 CHECKPOINT_FORMAT = "phase_rl.dqn/1"
 OBSERVATION_SIZE = 3  # (arg q, 1 - |q|, omega_a)
@@ -55,8 +56,6 @@ def save_agent(path: str | Path, actor: QValueActor, *, actions: Sequence[float]
                env_name: str, env_config: dict[str, Any] | None = None, trainer_config: dict[str, Any] | None = None,
                extra: dict[str, Any] | None = None) -> Path:
     """Write the agent's checkpoint (atomic rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     payload = {
         "format": CHECKPOINT_FORMAT,
         "state_dict": {k: v.detach().cpu().clone() for k, v in actor.module[0].module.state_dict().items()},
@@ -68,10 +67,7 @@ def save_agent(path: str | Path, actor: QValueActor, *, actions: Sequence[float]
         "trainer_config": trainer_config or {},
         **(extra or {}),
     }
-    tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(payload, tmp)
-    tmp.replace(path)
-    return path
+    return atomic_write(path, lambda handle: torch.save(payload, handle))
 
 
 def read_checkpoint(path: str | Path) -> dict[str, Any]:

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import os
 import random
-import tempfile
 from pathlib import Path
 from typing import Any, Callable
 
@@ -29,7 +28,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from phase_rl.errors import CheckpointError, PhaseRLError
-from phase_rl.run import atomic_write_text
+from phase_rl.run import atomic_write, atomic_write_text
 
 STATE_KIND = "phase_rl-training-state"
 STATE_VERSION = 1
@@ -72,21 +71,10 @@ def check_resumable(cfg: DictConfig, run_dir: Path) -> None:
 def save_training_state(path: str | Path, state: dict[str, Any]) -> Path:
     """``torch.save`` ``state`` to ``path`` atomically (temporary file in the same folder, rename)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     for stale in path.parent.glob(f".{path.name}.*.tmp"):  # of a writer killed mid-write (one writer per file)
         stale.unlink(missing_ok=True)
     payload = {"kind": STATE_KIND, "version": STATE_VERSION, **state}
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            torch.save(payload, handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_write(path, lambda handle: torch.save(payload, handle))
 
 
 def load_training_state(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
