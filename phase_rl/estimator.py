@@ -26,7 +26,7 @@ from phase_rl.signal.calibration import Calibration
 from phase_rl.signal.circular import wrap
 from phase_rl.signal.features import FEATURE_DIM, FeatureConfig, FeatureState, feature_step, features_offline
 
-BACKENDS = ("torch", "onnxruntime")
+BACKENDS = ("torch", "compile", "onnxruntime")
 FREQUENCY_TIME_CONSTANT_S = 0.5  # smoothing of the phase increment used to extrapolate gaps
 DTYPE = torch.float32
 
@@ -45,12 +45,13 @@ class StreamState:
     measured: torch.Tensor  # [N] was the last output measured (not extrapolated)
 
     @classmethod
-    def initial(cls, estimator: TrainedEstimator, n: int, device=None) -> "StreamState":
+    def initial(cls, estimator: TrainedEstimator, n: int, device=None, calibration_samples=None) -> "StreamState":
+        """Before the first sample; ``calibration_samples`` as :meth:`FeatureState.initial` takes it."""
         cfg = estimator.config
         device = torch.device(device) if device is not None else next(estimator.parameters()).device
         lstm_shape = (cfg.num_layers, n, cfg.hidden_size)
         return cls(
-            features=FeatureState.initial((n,), cfg.features, DTYPE, device),
+            features=FeatureState.initial((n,), cfg.features, DTYPE, device, calibration_samples),
             window=torch.zeros(n, cfg.window, FEATURE_DIM, dtype=DTYPE, device=device),
             run=torch.zeros(n, dtype=torch.long, device=device),
             hidden=torch.zeros(lstm_shape, dtype=DTYPE, device=device),
@@ -60,9 +61,9 @@ class StreamState:
             measured=torch.zeros(n, dtype=torch.bool, device=device),
         )
 
-    def reset_where(self, mask: torch.Tensor, estimator: TrainedEstimator) -> None:
+    def reset_where(self, mask: torch.Tensor, estimator: TrainedEstimator, calibration_samples=None) -> None:
         """Reset, in place, the trajectories where ``mask [N]`` is True."""
-        self.update_where(mask, StreamState.initial(estimator, mask.numel(), mask.device))
+        self.update_where(mask, StreamState.initial(estimator, mask.numel(), mask.device, calibration_samples))
 
     def update_where(self, mask: torch.Tensor, other: "StreamState") -> None:
         """Take, in place, ``other``'s state for the trajectories where ``mask [N]`` is True."""
@@ -95,11 +96,10 @@ def estimator_step(
     if cfg.streaming:
         restart = (run == 1).view(1, -1, 1)
         h0, c0 = hidden.masked_fill(restart, 0.0), cell.masked_fill(restart, 0.0)
-        output, (h1, c1) = estimator.network(features.unsqueeze(1), (h0, c0))
+        sincos, (h1, c1) = estimator.network.step(features, (h0, c0))
         keep = valid.view(1, -1, 1)
         hidden, cell = torch.where(keep, h1, hidden), torch.where(keep, c1, cell)
         window = state.window
-        sincos = output[:, -1]
     else:
         shifted = torch.cat([state.window[:, 1:], features.unsqueeze(1)], 1)
         window = torch.where(valid.view(-1, 1, 1), shifted, state.window)
@@ -119,11 +119,16 @@ def estimator_step(
 
 
 def step_function(estimator: TrainedEstimator, backend: str = "torch"):
-    """:func:`estimator_step` of ``estimator``, run by ``backend``: ``torch`` (eager, any device) or
+    """:func:`estimator_step` of ``estimator``, run by ``backend``: ``torch`` (eager, any device),
+    ``compile`` (``torch.compile``d on the first call, about 10 s; the fastest on a CPU) or
     ``onnxruntime`` (the step exported to ONNX once, a few seconds; CPU). Called as
     ``step(state, calibrated) -> (phase, measured, state)``; the same phases to float tolerance."""
     if backend == "torch":
         return functools.partial(estimator_step, estimator)
+    if backend == "compile":
+        from phase_rl.export import CompiledStep
+
+        return CompiledStep(estimator)
     if backend == "onnxruntime":
         from phase_rl.export import OnnxStep, onnx_bytes
 
@@ -134,14 +139,16 @@ def step_function(estimator: TrainedEstimator, backend: str = "torch"):
 
 
 def trajectory_features(
-    calibrated: torch.Tensor, rate: float, config: FeatureConfig, frame: torch.Tensor | None = None
+    calibrated: torch.Tensor, rate: float, config: FeatureConfig, frame: torch.Tensor | None = None,
+    calibration_samples=None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Raw features ``[N, T, 6]`` and validity ``[N, T]`` of calibrated trajectories, offline.
 
     The same dtype and feature step as :func:`estimator_step`; with ``TrainedEstimator.normalise``
-    on top this is exactly what the network sees online. ``frame`` is the calibration's rotation.
+    on top this is exactly what the network sees online. ``frame`` is the calibration's rotation,
+    fitted on the first ``calibration_samples`` (int or ``[N]``; None: the whole trajectory).
     """
-    return features_offline(calibrated.to(DTYPE), rate, config, frame)
+    return features_offline(calibrated.to(DTYPE), rate, config, frame, calibration_samples)
 
 
 def calibrate(positions: torch.Tensor, samples: int | None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -153,13 +160,15 @@ def calibrate(positions: torch.Tensor, samples: int | None) -> tuple[torch.Tenso
 
 
 def stream_phases(
-    estimator: TrainedEstimator, calibrated: torch.Tensor, frame: torch.Tensor | None = None
+    estimator: TrainedEstimator, calibrated: torch.Tensor, frame: torch.Tensor | None = None,
+    calibration_samples: int | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Phases and ``measured`` flags ``[N, T]`` of calibrated trajectories ``[N, T, 3]``, sample by sample."""
+    """Phases and ``measured`` flags ``[N, T]`` of calibrated trajectories ``[N, T, 3]``, sample by
+    sample; ``frame`` and ``calibration_samples`` as :func:`trajectory_features` takes them."""
     n, length, _ = calibrated.shape
     state = StreamState.initial(estimator, n, calibrated.device)
     if frame is not None:
-        state.features.frame = frame.to(DTYPE).clone()
+        state.features.calibrated_by(frame, calibration_samples)
     phases = torch.empty(n, length, dtype=DTYPE, device=calibrated.device)
     measured = torch.empty(n, length, dtype=torch.bool, device=calibrated.device)
     for t in range(length):
@@ -179,7 +188,7 @@ def estimate_offline(
     calibrated, frame = calibrate(positions, calibration_samples)
     if calibration_samples:
         calibrated[:, : calibration_samples - 1] = float("nan")
-    return stream_phases(estimator, calibrated, frame)
+    return stream_phases(estimator, calibrated, frame, calibration_samples)
 
 
 def _resample(values: np.ndarray, rate_in: float, rate_out: float) -> np.ndarray:
@@ -258,7 +267,7 @@ class OnlinePhaseEstimator:
                 phase = torch.full((self.n,), float("nan"), dtype=DTYPE, device=self.device)
                 return phase.cpu().numpy() if as_numpy else phase
             self._calibration = Calibration.fit(torch.stack(self._buffer, 1))
-            self._state.features.frame = self._calibration.rotation.to(DTYPE)
+            self._state.features.calibrated_by(self._calibration.rotation, self.calibration_samples)
             self._buffer = []
         phase, self.measured, self._state = self._step(self._state, self._calibration.apply(sample))
         return phase.cpu().numpy() if as_numpy else phase

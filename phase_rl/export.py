@@ -10,8 +10,9 @@ occluded) then the state tensors ``state_<name>`` of :data:`STATE_NAMES`; output
 A JSON file beside the export (``PATH.json``) holds the names, shapes, dtypes, the model's
 rate and the initial state of one marker; docs/export.md says how to calibrate.
 
-:class:`OnnxStep` runs an ONNX export with onnxruntime; ``OnlinePhaseEstimator(...,
-backend="onnxruntime")`` uses it for its steps.
+:class:`OnnxStep` runs an ONNX export with onnxruntime and :class:`CompiledStep` the same
+flat step through ``torch.compile``; they are the ``onnxruntime`` and ``compile`` backends of
+:func:`phase_rl.estimator.step_function`.
 """
 
 from __future__ import annotations
@@ -158,6 +159,27 @@ class OnnxStep:
     def __call__(self, state: StreamState, calibrated: torch.Tensor):
         arrays = [calibrated.to(torch.float32).numpy()] + [t.numpy() for t in state_tensors(state)]  # no copies
         phase, measured, *new_state = (torch.from_numpy(a) for a in self.session.run(self._outputs, dict(zip(self._inputs, arrays))))
+        return phase, measured, state_from_tensors(new_state)
+
+
+class CompiledStep:
+    """:func:`estimator_step` compiled by ``torch.compile`` (inductor: the feature step, LSTM
+    cell and extrapolation fused into a few C++ loops), called like it. The first call per
+    number of markers compiles (about 10 s; inductor caches the result across processes);
+    on a CPU it needs a C++ compiler."""
+
+    def __init__(self, estimator: TrainedEstimator):
+        self._module = torch.compile(EstimatorStep(estimator), dynamic=False, fullgraph=True)
+
+    def __call__(self, state: StreamState, calibrated: torch.Tensor):
+        # any call may (re)trace, and tracing PhaseLSTM.step reads nn.LSTM's weights, which dynamo
+        # only allows with allow_rnn; set directly, as torch._dynamo.config.patch costs ~30 us a call
+        config = torch._dynamo.config
+        allow_rnn, config.allow_rnn = config.allow_rnn, True
+        try:
+            phase, measured, *new_state = self._module(calibrated.to(torch.float32), *state_tensors(state))
+        finally:
+            config.allow_rnn = allow_rnn
         return phase, measured, state_from_tensors(new_state)
 
 

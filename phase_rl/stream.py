@@ -108,7 +108,7 @@ class StreamConfig:
     duration_s: float | None = None  # stop after this many seconds
     header: bool = True  # stdin: write a header line first
     threads: int = 1  # torch threads (one is fastest for one sample at a time)
-    backend: str = "torch"  # torch | onnxruntime (the same step exported to ONNX: less latency, docs/export.md)
+    backend: str = "torch"  # torch | compile | onnxruntime (the same step, compiled or exported: less latency, docs/export.md)
     lsl: LslOptions = field(default_factory=LslOptions)
 
 

@@ -21,7 +21,7 @@ def chain_env(batch, estimator, samples=3, backend="torch"):
     chain = Compose(
         MotionSynthesis(ALPHA, BETA, noise_m=0.001, seed=1),
         CalibrationBuffer(samples),
-        PhaseEstimator(estimator, backend=backend),
+        PhaseEstimator(estimator, samples, backend=backend),
         SyncObservation(phase_key="phase_est"),
     )
     return TransformedEnv(base, chain)
@@ -37,7 +37,7 @@ def test_specs_of_the_full_chain():
         check_env_specs(chain_env(batch, untrained()))
 
 
-@pytest.mark.parametrize("backend", ["torch", "onnxruntime"])
+@pytest.mark.parametrize("backend", ["torch", "compile", "onnxruntime"])
 def test_phase_estimator_in_the_env_equals_the_offline_evaluation(backend):
     if backend == "onnxruntime":
         pytest.importorskip("onnxruntime")

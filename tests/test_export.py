@@ -1,4 +1,4 @@
-"""Export of the streaming estimator (ONNX, TorchScript) and the onnxruntime backend."""
+"""Export of the streaming estimator (ONNX, TorchScript) and the onnxruntime and compile backends."""
 
 from __future__ import annotations
 
@@ -38,7 +38,7 @@ def reference(positions):
     estimator = TrainedEstimator.load()
     calibrated, rotation = calibrate(torch.from_numpy(positions).transpose(0, 1), CALIBRATION)
     calibrated[:, : CALIBRATION - 1] = float("nan")
-    phases, measured = stream_phases(estimator, calibrated, rotation)
+    phases, measured = stream_phases(estimator, calibrated, rotation, CALIBRATION)
     return calibrated.float(), rotation.float(), phases.numpy(), measured.numpy()
 
 
@@ -75,6 +75,7 @@ def test_onnx_file_run_by_onnxruntime_gives_the_pytorch_phases(onnx_export, refe
     n = calibrated.shape[0]
     state = _initial_state(spec, n)
     state[names.index("state_frame") - 1] = rotation.numpy()  # the calibration's rotation
+    state[names.index("state_evidence") - 1][:] = CALIBRATION  # and the samples it was fitted on
     phases, measured = [], []
     for t in range(calibrated.shape[1]):
         phase, flag, *state = session.run(None, dict(zip(names, [calibrated[:, t].numpy(), *state])))
@@ -92,7 +93,9 @@ def test_torchscript_file_gives_the_pytorch_phases(tmp_path, reference):
     module = torch.jit.load(str(path))
     spec = json.loads((tmp_path / "step.pt.json").read_text())
     state = [torch.from_numpy(a) for a in _initial_state(spec, calibrated.shape[0])]
-    state[[e["name"] for e in spec["inputs"][1:]].index("state_frame")] = rotation
+    names = [e["name"] for e in spec["inputs"][1:]]
+    state[names.index("state_frame")] = rotation
+    state[names.index("state_evidence")][:] = CALIBRATION
     phases = []
     for t in range(calibrated.shape[1]):
         phase, _, *state = module(calibrated[:, t], *state)
@@ -100,16 +103,17 @@ def test_torchscript_file_gives_the_pytorch_phases(tmp_path, reference):
     _assert_same_phases(np.stack(phases, 1), expected)
 
 
-def test_onnxruntime_backend_steps_like_the_torch_backend(positions):
+@pytest.mark.parametrize("backend", ["onnxruntime", "compile"])
+def test_fast_backends_step_like_the_torch_backend(positions, backend):
     torch_backend = OnlinePhaseEstimator.from_checkpoint(calibration_samples=CALIBRATION)
-    onnx_backend = OnlinePhaseEstimator.from_checkpoint(calibration_samples=CALIBRATION, backend="onnxruntime")
+    fast_backend = OnlinePhaseEstimator.from_checkpoint(calibration_samples=CALIBRATION, backend=backend)
     for n, markers in ((3, positions), (1, positions[:, 1:2])):
         torch_backend.reset(n)
-        onnx_backend.reset(n)
+        fast_backend.reset(n)
         expected = np.stack([torch_backend.step(sample) for sample in markers])
-        phases = np.stack([onnx_backend.step(sample) for sample in markers])
+        phases = np.stack([fast_backend.step(sample) for sample in markers])
         _assert_same_phases(phases, expected)
-        assert np.array_equal(onnx_backend.measured.numpy(), torch_backend.measured.numpy())
+        assert np.array_equal(fast_backend.measured.numpy(), torch_backend.measured.numpy())
 
 
 def test_bad_format_and_missing_checkpoint_fail_in_one_line_and_write_nothing(tmp_path, capsys):

@@ -412,6 +412,27 @@ class TestFeatures:
             scaled, scaled_valid = features_offline(positions, RATE, FeatureConfig(scale=scale))
             assert torch.equal(scaled_valid, valid) and torch.isfinite(scaled[110]).all()
 
+    def test_short_buffer_counts_as_its_samples_and_the_centre_converges_in_a_cycle(self):
+        config = FeatureConfig()
+        # a 3-sample buffer at the turning point: its centre is one amplitude off the true one
+        offset = calibrated_sine(2000) - calibrated_sine(2000)[:3].mean(0)
+        period = int(RATE / 0.6)
+
+        def centre_error(calibration_samples, at):
+            state = FeatureState.initial((), config, torch.float64, calibration_samples=calibration_samples)
+            for t in range(at):
+                _, _, state = feature_step(state, offset[t], RATE, config)
+            return float((state.centre2 - offset.mean(0)).norm() / 0.1)
+
+        assert centre_error(3, 0) > 0.9
+        warm = centre_error(3, 2 * period)  # the buffer weighs as 3 samples: the mean of what was seen
+        cold = centre_error(None, 2 * period)  # a buffer worth "infinitely many" samples: slow relaxation
+        assert warm < 0.15 and cold > 0.5
+        # a long buffer (or a whole trajectory) keeps the plain exponential weights from the start
+        long, whole = (features_offline(offset, RATE, config, torch.eye(3, dtype=torch.float64), samples)[0]
+                       for samples in (600, None))  # 600 = 2 time constants: beyond it, no warm start
+        torch.testing.assert_close(long, whole, equal_nan=True)
+
     @pytest.mark.parametrize("scale", ADAPTIVE_SCALES)
     def test_adaptive_scale_is_amplitude_invariant_after_transient(self, scale):
         config = FeatureConfig(scale=scale)

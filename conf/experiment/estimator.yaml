@@ -10,10 +10,13 @@ defaults:
   - override /data: synthetic_large
 trainer:
   supervised:
-    epochs: 5
-    batch_size: 256
-    windows_per_epoch: 256000
+    epochs: 6
+    # 32 sequences of 8 s (800 samples) per step: the LSTM learns from more than a cycle of
+    # context, as it runs online (docs/decisions.md); as many samples per step as 256 x 1 s
+    batch_size: 32
+    windows_per_epoch: 32000
     lr: 0.002
     lr_schedule: cosine
     calibration: mixed
-    sequence_length: 100
+    buffer_samples: [3, 10, 20, 50, 100, 200, 300]  # 3: the paper's closed loop
+    sequence_length: 800

@@ -41,6 +41,21 @@ class PhaseLSTM(nn.Module):
         output, state = self.lstm(features, state)
         return self.head(self.dropout(output)), state
 
+    def step(self, features: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor]):
+        """One sample, for inference: features ``[N, 6]`` and state ``[layers, N, H]`` ->
+        (sin, cos) ``[N, 2]`` and the new state. The same arithmetic as :meth:`forward` on a
+        sequence of length 1 (in eval mode), through ``lstm_cell``: one fused cell per layer
+        instead of a whole sequence kernel, several times faster for one sample."""
+        hidden, cell = [], []
+        x = features
+        for layer in range(self.lstm.num_layers):
+            weights = [getattr(self.lstm, f"{name}_l{layer}") for name in ("weight_ih", "weight_hh", "bias_ih", "bias_hh")]
+            h, c = torch.lstm_cell(x, (state[0][layer], state[1][layer]), *weights)
+            hidden.append(h)
+            cell.append(c)
+            x = h
+        return self.head(x), (torch.stack(hidden), torch.stack(cell))
+
     def window_output(self, windows: torch.Tensor) -> torch.Tensor:
         """(sin, cos) ``[N, 2]`` at the last sample of each window ``[N, w, 6]``."""
         output, _ = self.lstm(windows)

@@ -18,6 +18,14 @@ Two scalings (``FeatureConfig.scale``):
   their amplitudes, like a phase portrait. This makes the features invariant to a
   person's amplitude and frequency, and removes centre drift and the centre and axis
   errors of a short calibration buffer.
+
+  The running statistics start from the calibration, worth as many samples as its buffer
+  had (:meth:`FeatureState.calibrated_by`): each sample is averaged in with weight
+  ``max(alpha, 1 / evidence)`` (the centre's second stage ``max(alpha, 2 / evidence)``),
+  ``evidence`` counting the buffer's samples and those seen since. So after a buffer of l = 3 samples the centre is the plain mean of everything seen
+  (right after one cycle) instead of relaxing from the 3-sample centre over seconds, while
+  after a buffer of two time constants or more, or a whole-trajectory calibration, the
+  weights are the exponential average's from the start.
 """
 
 from __future__ import annotations
@@ -31,6 +39,8 @@ from phase_rl.signal.calibration import rotation_onto_x
 
 FEATURE_DIM = 6
 SCALES = ("none", "adaptive")
+UNCALIBRATED_EVIDENCE = 1e9  # no calibration buffer (or a whole trajectory): plain exponential averages
+MIN_EVIDENCE = 10.0  # the priors of amplitude and frequency count for at least this many samples
 
 
 @dataclass
@@ -61,9 +71,13 @@ class FeatureState:
     axis: torch.Tensor  # [..., 3] running principal axis (unit, calibrated frame)
     mean_square: torch.Tensor  # [...] running mean squared distance to the centre
     velocity_square: torch.Tensor  # [...] running mean squared velocity
+    evidence: torch.Tensor  # [...] samples the running statistics stand for (buffer + seen since)
 
     @classmethod
-    def initial(cls, batch_shape, config: FeatureConfig, dtype=torch.float32, device=None) -> "FeatureState":
+    def initial(cls, batch_shape, config: FeatureConfig, dtype=torch.float32, device=None,
+                calibration_samples=None) -> "FeatureState":
+        """The state before the first sample, after a calibration fitted on ``calibration_samples``
+        (int or ``[...]``; None: on the whole trajectory, or none)."""
         batch_shape = tuple(batch_shape)
         a2 = config.prior_amplitude_m**2 / 2
         w2 = (2 * math.pi * config.prior_frequency_hz) ** 2
@@ -80,11 +94,19 @@ class FeatureState:
             axis=e_x,
             mean_square=torch.full(batch_shape, a2, dtype=dtype, device=device),
             velocity_square=torch.full(batch_shape, a2 * w2, dtype=dtype, device=device),
+            evidence=_evidence(calibration_samples, batch_shape, dtype, device),
         )
 
-    def reset_where(self, mask: torch.Tensor, config: FeatureConfig) -> None:
+    def calibrated_by(self, rotation: torch.Tensor, samples) -> None:
+        """Start from a calibration: its rotation ``[..., 3, 3]`` (lab -> calibrated) and the
+        number of samples it was fitted on (an int, ``[...]``, or None for a whole trajectory)."""
+        self.frame = rotation.to(self.frame).expand_as(self.frame).clone()
+        self.evidence = _evidence(samples, self.evidence.shape, self.evidence.dtype, self.evidence.device)
+
+    def reset_where(self, mask: torch.Tensor, config: FeatureConfig, calibration_samples=None) -> None:
         """Reset, in place, the entries where ``mask [...]`` is True."""
-        fresh = FeatureState.initial(mask.shape, config, self.last_position.dtype, self.last_position.device)
+        fresh = FeatureState.initial(mask.shape, config, self.last_position.dtype, self.last_position.device,
+                                     calibration_samples)
         self.update_where(mask, fresh)
 
     def update_where(self, mask: torch.Tensor, other: "FeatureState") -> None:
@@ -93,6 +115,14 @@ class FeatureState:
             old, new = getattr(self, f.name), getattr(other, f.name)
             m = mask.reshape(mask.shape + (1,) * (old.dim() - mask.dim()))
             setattr(self, f.name, torch.where(m, new, old))
+
+
+def _evidence(calibration_samples, shape, dtype, device) -> torch.Tensor:
+    """``[shape]``: what the running statistics stand for before the first sample."""
+    if calibration_samples is None:
+        return torch.full(shape, UNCALIBRATED_EVIDENCE, dtype=dtype, device=device)
+    samples = torch.as_tensor(calibration_samples, dtype=dtype, device=device)
+    return samples.clamp(min=MIN_EVIDENCE).expand(shape).clone()
 
 
 SIGN_MARGIN = 0.1  # lab components closer than this are a tie: the running axis keeps its sign
@@ -138,22 +168,29 @@ def feature_step(
         axis=state.axis,
         mean_square=state.mean_square,
         velocity_square=state.velocity_square,
+        evidence=state.evidence,
     )
     if config.scale == "none":
         features = torch.cat([position, velocity], -1)
     else:
-        alpha = 1.0 - math.exp(-1.0 / (config.time_constant_s * rate))
+        evidence = state.evidence + seen.to(position.dtype)
+        exponential = 1.0 - math.exp(-1.0 / (config.time_constant_s * rate))
+        alpha = evidence.reciprocal().clamp(min=exponential)
+        # the second stage averages the first with linearly growing weights (2 / evidence) while
+        # evidence is short, so the early, poor first-stage centres fade quickly
+        alpha2 = (2 * evidence.reciprocal()).clamp(min=exponential, max=1.0)
         seen_w = (alpha * seen.to(position.dtype)).unsqueeze(-1)
         valid_w = alpha * valid.to(position.dtype)
         safe = torch.where(seen.unsqueeze(-1), position, state.centre)
         centre = state.centre + seen_w * (safe - state.centre)
-        centre2 = state.centre2 + seen_w * (centre - state.centre2)
+        centre2 = state.centre2 + (alpha2 * seen.to(position.dtype)).unsqueeze(-1) * (centre - state.centre2)
         offset = safe - centre2
         mean_square = state.mean_square + seen_w[..., 0] * ((offset**2).sum(-1) - state.mean_square)
         safe_velocity = velocity.masked_fill(torch.isnan(velocity), 0.0)
         velocity_square = state.velocity_square + valid_w * ((safe_velocity**2).sum(-1) - state.velocity_square)
         new_state.centre, new_state.centre2 = centre, centre2
         new_state.mean_square, new_state.velocity_square = mean_square, velocity_square
+        new_state.evidence = evidence
         if config.running_axis:
             outer = offset.unsqueeze(-1) * offset.unsqueeze(-2)
             covariance = state.covariance + seen_w.unsqueeze(-1) * (outer - state.covariance)
@@ -171,15 +208,17 @@ def feature_step(
 
 
 def features_offline(
-    positions: torch.Tensor, rate: float, config: FeatureConfig, frame: torch.Tensor | None = None
+    positions: torch.Tensor, rate: float, config: FeatureConfig, frame: torch.Tensor | None = None,
+    calibration_samples=None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Features ``[..., T, 6]`` and validity ``[..., T]`` of calibrated ``positions [..., T, 3]``.
 
-    ``frame [..., 3, 3]`` is the rotation of their calibration (identity if None).
+    ``frame [..., 3, 3]`` is the rotation of their calibration (identity if None), fitted on
+    ``calibration_samples`` (int or ``[...]``; None: the whole trajectory).
     """
     state = FeatureState.initial(positions.shape[:-2], config, positions.dtype, positions.device)
     if frame is not None:
-        state.frame = frame.to(positions.dtype).expand_as(state.frame).clone()
+        state.calibrated_by(frame, calibration_samples)
     features, valid = [], []
     for t in range(positions.shape[-2]):
         f, v, state = feature_step(state, positions[..., t, :], rate, config)

@@ -43,20 +43,22 @@ log = logging.getLogger("phase_rl")
 
 def calibrated_copies(
     batch: LabelledBatch, mode: str, buffer_samples: list[int], seed: int
-) -> list[tuple[torch.Tensor, torch.Tensor]]:
-    """(calibrated positions, rotations) for training: whole-trajectory calibration, plus, in
-    ``mixed`` mode, a copy calibrated from a buffer of the first l samples (l drawn per
-    trajectory; the samples before the buffer is full are withheld, as online)."""
-    copies = [calibrate(batch.positions, None)]
+) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]]:
+    """(calibrated positions, rotations, buffer lengths) for training: whole-trajectory
+    calibration (lengths None), plus, in ``mixed`` mode, a copy calibrated from a buffer of the
+    first l samples (l drawn per trajectory; the samples before the buffer is full are
+    withheld, as online)."""
+    copies = [(*calibrate(batch.positions, None), None)]
     if mode == "mixed":
         rng = random.Random(seed)
-        rows = []
+        rows, lengths = [], []
         for i in range(batch.positions.shape[0]):
             samples = rng.choice(buffer_samples)
             calibrated, rotation = calibrate(batch.positions[i : i + 1], samples)
             calibrated[:, : samples - 1] = float("nan")
             rows.append((calibrated, rotation))
-        copies.append((torch.cat([c for c, _ in rows]), torch.cat([r for _, r in rows])))
+            lengths.append(samples)
+        copies.append((torch.cat([c for c, _ in rows]), torch.cat([r for _, r in rows]), torch.tensor(lengths)))
     elif mode != "trajectory":
         raise ValueError(f"trainer.supervised.calibration must be 'trajectory' or 'mixed', got {mode!r}")
     return copies
@@ -102,7 +104,7 @@ def build_window_sets(cfg: DictConfig) -> tuple[dict[str, WindowSet], Normaliser
         copies = calibrated_copies(
             batch, cfg.trainer.supervised.calibration, list(cfg.trainer.supervised.buffer_samples), cfg.seed
         )
-        pairs = [trajectory_features(c, batch.rate, model_cfg.features, frame) for c, frame in copies]
+        pairs = [trajectory_features(c, batch.rate, model_cfg.features, frame, lengths) for c, frame, lengths in copies]
         features = torch.cat([f for f, _ in pairs])
         valid = torch.cat([v for _, v in pairs])
         raw[name] = (features, valid, batch.labels.repeat(len(copies), 1), batch.rate)

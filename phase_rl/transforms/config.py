@@ -22,4 +22,4 @@ class TransformsConfig:
     motion: MotionConfig = field(default_factory=MotionConfig)
     calibration_samples: int = 3
     checkpoint: str | None = None  # estimator checkpoint; None: the shipped one
-    backend: str = "torch"  # how PhaseEstimator runs the step: torch, or onnxruntime (CPU; docs/export.md)
+    backend: str = "torch"  # how PhaseEstimator runs the step: torch, compile or onnxruntime (docs/export.md)

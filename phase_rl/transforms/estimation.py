@@ -162,11 +162,12 @@ class PhaseEstimator(_PerSampleTransform):
     and ``phase_est_valid`` is False; through a gap it is extrapolated (see estimator.py).
     """
 
-    def __init__(self, estimator: TrainedEstimator, in_key: str = "position_cal", out_key: str = "phase_est",
-                 rotation_key: str = "calibration_rotation", backend: str = "torch"):
+    def __init__(self, estimator: TrainedEstimator, calibration_samples: int, in_key: str = "position_cal",
+                 out_key: str = "phase_est", rotation_key: str = "calibration_rotation", backend: str = "torch"):
         super().__init__(in_keys=[in_key, rotation_key], out_keys=[out_key, f"{out_key}_valid"])
         self.estimator = estimator.eval()
-        self.step = step_function(self.estimator, backend)  # estimator_step, eager or through onnxruntime
+        self.calibration_samples = int(calibration_samples)  # the CalibrationBuffer's l: what its calibration is worth
+        self.step = step_function(self.estimator, backend)  # estimator_step: eager, compiled or through onnxruntime
         self.state: StreamState | None = None
 
     def reset_state(self, mask: torch.Tensor, tensordict: TensorDictBase) -> None:
@@ -175,9 +176,9 @@ class PhaseEstimator(_PerSampleTransform):
         if next(self.estimator.parameters()).device != dev:
             self.estimator.to(dev)  # the network runs where the td is (cfg.device loads it there already)
         if self.state is None or self.state.run.numel() != shape.numel() or self.state.run.device != dev:
-            self.state = StreamState.initial(self.estimator, shape.numel(), dev)
+            self.state = StreamState.initial(self.estimator, shape.numel(), dev, self.calibration_samples)
         rows = mask.to(dev).unsqueeze(-1).expand(shape).reshape(-1)
-        self.state.reset_where(rows, self.estimator)
+        self.state.reset_where(rows, self.estimator, self.calibration_samples)
 
     def advance(self, tensordict: TensorDictBase, rows: torch.Tensor | None) -> TensorDictBase:
         calibrated = tensordict.get(self.in_keys[0])
@@ -235,5 +236,5 @@ def estimation_transforms(cfg: DictConfig) -> list[Transform]:
     return [
         MotionSynthesis(alpha, beta, motion.noise * NOISE_UNITS[motion.noise_unit], seed=cfg.seed),
         CalibrationBuffer(cfg.transforms.calibration_samples),
-        PhaseEstimator(estimator, backend=cfg.transforms.backend),
+        PhaseEstimator(estimator, cfg.transforms.calibration_samples, backend=cfg.transforms.backend),
     ]
