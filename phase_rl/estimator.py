@@ -219,7 +219,7 @@ class OnlinePhaseEstimator:
         self.calibration_samples = int(calibration_samples)
         self.backend = backend
         self._step = step_function(estimator, backend)
-        self.reset(1)
+        self._forget(1)
 
     @classmethod
     def from_checkpoint(
@@ -248,7 +248,15 @@ class OnlinePhaseEstimator:
         return self.calibration_samples + self.estimator.config.window
 
     def reset(self, n: int) -> None:
-        """Forget everything; the next ``step`` takes ``n`` trajectories."""
+        """Forget everything; the next ``step`` takes ``n`` trajectories.
+
+        Also runs one throwaway step of ``n`` occluded samples, so that a backend that
+        compiles (``compile``) does it here and not on the first live sample."""
+        self._forget(n)
+        self._step(StreamState.initial(self.estimator, self.n, self.device),
+                   torch.full((self.n, 3), float("nan"), dtype=DTYPE, device=self.device))
+
+    def _forget(self, n: int) -> None:
         self.n = int(n)
         self._buffer: list[torch.Tensor] = []
         self._calibration: Calibration | None = None

@@ -66,14 +66,22 @@ def test_online_step_8_trajectories(benchmark, streaming):
     print(f"\nOnlinePhaseEstimator.step, {N} trajectories, streaming={streaming}: {median:.1f} us median")
 
 
-def test_online_step_8_trajectories_onnxruntime(benchmark):
-    pytest.importorskip("onnxruntime")
-    online = OnlinePhaseEstimator.from_checkpoint(calibration_samples=20, backend="onnxruntime")
-    samples = _warmed_up(online)
+@pytest.mark.parametrize("backend", ["compile", "onnxruntime"])
+def test_online_step_8_trajectories_fast_backend(benchmark, backend):
+    if backend == "onnxruntime":
+        pytest.importorskip("onnxruntime")
+    online = OnlinePhaseEstimator.from_checkpoint(calibration_samples=20, backend=backend)
+    samples = _warmed_up(online)  # (the compile backend compiles on its first step, in here)
     benchmark(lambda: online.step(next(samples)))
     median = _median_us(benchmark)
+    p99 = _p99_us(benchmark)
+    print(f"\nOnlinePhaseEstimator.step, {N} trajectories, backend={backend}: {median:.1f} us median, {p99:.1f} us p99")
+
+
+def _p99_us(benchmark) -> float:
     p99 = float(np.percentile(benchmark.stats.stats.data, 99)) * 1e6
-    print(f"\nOnlinePhaseEstimator.step, {N} trajectories, backend=onnxruntime: {median:.1f} us median, {p99:.1f} us p99")
+    benchmark.extra_info["p99_us"] = p99
+    return p99
 
 
 def _closed_loop_env(batch: int, backend: str = "torch"):
@@ -91,10 +99,12 @@ def _closed_loop_env(batch: int, backend: str = "torch"):
     return cfg, make_env(cfg, batch_size=[batch])
 
 
-@pytest.mark.parametrize("backend", ["torch", "onnxruntime"])
-def test_one_decision_b1_m8(benchmark, backend):
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
+BACKENDS = ["torch", "compile", "onnxruntime"]
 
+
+def _warmed_up_decision(backend: str):
+    """The env (B = 1, M = 8) with the estimated-phase chain past its warm-up, and the shipped
+    group-1 agent."""
     from phase_rl.modules.qnet import load_agent, shipped_checkpoint
 
     if backend == "onnxruntime":
@@ -104,6 +114,35 @@ def test_one_decision_b1_m8(benchmark, backend):
     td = env.reset()
     for _ in range(20):
         td = env.rand_step(td)["next"]
+    return env, actor, td
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_one_decision_b1_m8(benchmark, backend):
+    """The issue's decision: a new sample of the 8 oscillators' phases -> synthesis ->
+    calibration -> estimator -> sync observation -> DQN -> action (the transform chain and
+    the policy; the Kuramoto integration that makes the next sample is not in it)."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    env, actor, td = _warmed_up_decision(backend)
+    sample = td.select(*env.base_env.observation_spec.keys())
+
+    def decision():
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            return actor(env.transform(sample.copy()))
+
+    benchmark(decision)
+    median, p99 = _median_us(benchmark), _p99_us(benchmark)
+    print(f"\none decision (synthesis + calibration + LSTM + DQN), B=1, M=8, backend={backend}: "
+          f"{median:.1f} us median, {p99:.1f} us p99")
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_env_step_with_decision_b1_m8(benchmark, backend):
+    """The same decision inside ``env.step``: plus the Kuramoto integration and TorchRL's step."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    env, actor, td = _warmed_up_decision(backend)
 
     def decision():
         nonlocal td
@@ -111,11 +150,8 @@ def test_one_decision_b1_m8(benchmark, backend):
             td = env.step(actor(td))["next"]
 
     benchmark(decision)
-    median = _median_us(benchmark)
-    p99 = float(np.percentile(benchmark.stats.stats.data, 99)) * 1e6
-    benchmark.extra_info["p99_us"] = p99
-    print(f"\none decision (env step + synthesis + calibration + LSTM + DQN), B=1, M=8, backend={backend}: "
-          f"{median:.1f} us median, {p99:.1f} us p99")
+    median, p99 = _median_us(benchmark), _p99_us(benchmark)
+    print(f"\nenv step + decision, B=1, M=8, backend={backend}: {median:.1f} us median, {p99:.1f} us p99")
 
 
 def test_env_with_full_chain_b256(benchmark):

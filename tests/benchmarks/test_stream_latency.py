@@ -126,7 +126,7 @@ def test_loop_body_24(benchmark, pylsl):
     _stats(benchmark, f"stream loop body (select + scale + step + push), {N} markers")
 
 
-@pytest.mark.parametrize("backend", ["torch", "onnxruntime"])
+@pytest.mark.parametrize("backend", ["torch", "compile", "onnxruntime"])
 def test_stream_keeps_up_100hz_24(benchmark, pylsl, backend):
     total = int(SECONDS * RATE)
     values = mocap_mm(total)
