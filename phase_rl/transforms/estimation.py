@@ -108,6 +108,8 @@ class CalibrationBuffer(_PerSampleTransform):
         super().__init__(in_keys=[in_key], out_keys=[out_key, flag_key, rotation_key])
         self.samples = int(samples)
         self.buffer = self.count = self.calibration = None
+        self.ready = self.rotation = None  # [B, M] buffer full; [B, M, 3, 3] float32 rotations
+        self.all_full = False
 
     def reset_state(self, mask: torch.Tensor, tensordict: TensorDictBase) -> None:
         position = tensordict.get(self.in_keys[0])
@@ -121,11 +123,26 @@ class CalibrationBuffer(_PerSampleTransform):
         mask = mask.to(dev)
         self.count[mask] = 0
         self.buffer[mask] = float("nan")
+        self.all_full = False
+        self.ready = self.count >= self.samples
+        self.rotation = self.calibration.rotation.float()
 
     def advance(self, tensordict: TensorDictBase, rows: torch.Tensor | None) -> TensorDictBase:
         if self.buffer is None:
             self.reset_state(reset_mask(None, tensordict.batch_size, tensordict.device), tensordict)
         position = tensordict.get(self.in_keys[0]).double()
+        if not self.all_full:  # (once every buffer is full, until a reset, a sample only needs applying)
+            self._fill(position, rows)
+        calibrated = self.calibration.apply(position)
+        if not self.all_full:
+            calibrated = torch.where(self.ready.unsqueeze(-1), calibrated, torch.full_like(calibrated, float("nan")))
+        tensordict.set(self.out_keys[0], calibrated.float())
+        tensordict.set(self.out_keys[1], self.ready)
+        tensordict.set(self.out_keys[2], self.rotation)
+        return tensordict
+
+    def _fill(self, position: torch.Tensor, rows: torch.Tensor | None) -> None:
+        """Add the sample to the buffers still filling (of the envs in ``rows``); fit the full ones."""
         filling = self.count < self.samples
         if rows is not None:
             filling = filling & rows.unsqueeze(-1)
@@ -138,13 +155,9 @@ class CalibrationBuffer(_PerSampleTransform):
             self.calibration.centre[just_full] = fitted.centre
             self.calibration.rotation[just_full] = fitted.rotation
             self.calibration.variance_share[just_full] = fitted.variance_share
-        ready = self.count >= self.samples
-        calibrated = self.calibration.apply(position)
-        calibrated = torch.where(ready.unsqueeze(-1), calibrated, torch.full_like(calibrated, float("nan")))
-        tensordict.set(self.out_keys[0], calibrated.float())
-        tensordict.set(self.out_keys[1], ready)
-        tensordict.set(self.out_keys[2], self.calibration.rotation.float())
-        return tensordict
+            self.rotation = self.calibration.rotation.float()
+        self.ready = self.count >= self.samples
+        self.all_full = bool(self.ready.all())
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         shape = observation_spec[self.in_keys[0]].shape
