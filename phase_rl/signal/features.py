@@ -22,10 +22,11 @@ Two scalings (``FeatureConfig.scale``):
   The running statistics start from the calibration, worth as many samples as its buffer
   had (:meth:`FeatureState.calibrated_by`): each sample is averaged in with weight
   ``max(alpha, 1 / evidence)`` (the centre's second stage ``max(alpha, 2 / evidence)``),
-  ``evidence`` counting the buffer's samples and those seen since. So after a buffer of l = 3 samples the centre is the plain mean of everything seen
-  (right after one cycle) instead of relaxing from the 3-sample centre over seconds, while
-  after a buffer of two time constants or more, or a whole-trajectory calibration, the
-  weights are the exponential average's from the start.
+  ``evidence`` counting the buffer's samples and those seen since. So after a buffer of
+  l = 3 samples the centre is the plain mean of everything seen (right after one cycle)
+  instead of relaxing from the 3-sample centre over seconds, while after a buffer of two
+  time constants or more, or a whole-trajectory calibration, the weights are the
+  exponential average's from the start.
 """
 
 from __future__ import annotations

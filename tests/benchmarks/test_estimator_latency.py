@@ -71,7 +71,7 @@ def test_online_step_8_trajectories_fast_backend(benchmark, backend):
     if backend == "onnxruntime":
         pytest.importorskip("onnxruntime")
     online = OnlinePhaseEstimator.from_checkpoint(calibration_samples=20, backend=backend)
-    samples = _warmed_up(online)  # (the compile backend compiles on its first step, in here)
+    samples = _warmed_up(online)  # (its reset compiles the compile backend, outside the timing)
     benchmark(lambda: online.step(next(samples)))
     median = _median_us(benchmark)
     p99 = _p99_us(benchmark)
