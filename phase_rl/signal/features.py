@@ -20,7 +20,7 @@ Two scalings (``FeatureConfig.scale``):
   errors of a short calibration buffer.
 
   The running statistics start from the calibration, worth as many samples as its buffer
-  had (:meth:`FeatureState.calibrated_by`): each sample is averaged in with weight
+  had, and at least ``MIN_EVIDENCE`` (:meth:`FeatureState.calibrated_by`): each sample is averaged in with weight
   ``max(alpha, 1 / evidence)`` (the centre's second stage ``max(alpha, 2 / evidence)``),
   ``evidence`` counting the buffer's samples and those seen since. So after a buffer of
   l = 3 samples the centre is the plain mean of everything seen (right after one cycle)
