@@ -10,6 +10,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO, Callable
 
+from phase_rl.errors import CheckpointError
+
 log = logging.getLogger("phase_rl")
 _UMASK = os.umask(0)
 os.umask(_UMASK)
@@ -38,6 +40,27 @@ def atomic_write(path: Path, write: Callable[[BinaryIO], object]) -> Path:
 def atomic_write_text(path: Path, text: str) -> None:
     """Write ``text`` (UTF-8) to ``path`` atomically (:func:`atomic_write`)."""
     atomic_write(path, lambda handle: handle.write(text.encode("utf-8")))
+
+
+def load_saved(path: Path, what: str, kind_key: str, kind: str, version: int | None = None, *,
+               map_location="cpu", weights_only: bool = True) -> dict[str, Any]:
+    """The dict a phase_rl writer saved at ``path`` with ``torch.save``: ``payload[kind_key] ==
+    kind`` (and ``payload["version"] == version`` unless None). Otherwise a one-line
+    CheckpointError naming the file and ``what`` it should be: missing, unreadable (truncated,
+    foreign), not ours, or of another version."""
+    import torch
+
+    if not path.is_file():
+        raise CheckpointError(f"{path}: {what} not found")
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=weights_only)
+    except Exception as error:  # noqa: BLE001 - a truncated or foreign file is the user's to fix
+        raise CheckpointError(f"{path}: not a readable {what} ({type(error).__name__})") from None
+    if not isinstance(payload, dict) or payload.get(kind_key) != kind:
+        raise CheckpointError(f"{path}: not a phase_rl {what}")
+    if version is not None and payload.get("version") != version:
+        raise CheckpointError(f"{path}: {what} version {payload.get('version')}, this phase_rl reads {version}")
+    return payload
 
 
 def deep_merge(into: dict, update: dict) -> dict:

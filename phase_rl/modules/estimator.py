@@ -17,7 +17,7 @@ from torch import nn
 
 from phase_rl.errors import CheckpointError
 from phase_rl.modules.config import EstimatorConfig
-from phase_rl.run import atomic_write
+from phase_rl.run import atomic_write, load_saved
 from phase_rl.signal.features import FEATURE_DIM, FeatureConfig, Normaliser
 
 CHECKPOINT_KIND = "phase_rl.estimator"
@@ -112,18 +112,8 @@ class TrainedEstimator(nn.Module):
     def load(cls, path: str | Path | None = None, device: str | torch.device = "cpu") -> "TrainedEstimator":
         """Load a checkpoint (None: the one shipped in the package), in eval mode."""
         path = Path(path) if path is not None else SHIPPED_CHECKPOINT
-        if not path.is_file():
-            raise CheckpointError(f"{path}: estimator checkpoint not found")
-        try:
-            payload = torch.load(path, map_location=device, weights_only=False)
-        except Exception as error:  # a truncated or foreign file
-            raise CheckpointError(f"{path}: not a readable checkpoint ({type(error).__name__})") from None
-        if not isinstance(payload, dict) or payload.get("kind") != CHECKPOINT_KIND:
-            raise CheckpointError(f"{path}: not a phase_rl estimator checkpoint")
-        if payload.get("version") != CHECKPOINT_VERSION:
-            raise CheckpointError(
-                f"{path}: estimator checkpoint version {payload.get('version')}, this phase_rl reads {CHECKPOINT_VERSION}"
-            )
+        payload = load_saved(path, "estimator checkpoint", "kind", CHECKPOINT_KIND, CHECKPOINT_VERSION,
+                             map_location=device, weights_only=False)
         raw = dict(payload["config"])
         raw["features"] = FeatureConfig(**raw["features"])
         config = EstimatorConfig(**raw)

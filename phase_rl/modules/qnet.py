@@ -17,7 +17,7 @@ from torchrl.data import Categorical
 from torchrl.modules import MLP, QValueActor
 
 from phase_rl.errors import CheckpointError
-from phase_rl.run import atomic_write
+from phase_rl.run import atomic_write, load_saved
 
 CHECKPOINT_FORMAT = "phase_rl.dqn/1"
 OBSERVATION_SIZE = 3  # (arg q, 1 - |q|, omega_a)
@@ -72,16 +72,7 @@ def save_agent(path: str | Path, actor: QValueActor, *, actions: Sequence[float]
 
 def read_checkpoint(path: str | Path) -> dict[str, Any]:
     """The checkpoint dict; CheckpointError naming the file if missing or not ours."""
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"{path}: DQN checkpoint not found")
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as error:  # noqa: BLE001 - any unreadable file is the user's to fix
-        raise CheckpointError(f"{path}: not a readable DQN checkpoint ({type(error).__name__})") from None
-    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointError(f"{path}: not a phase_rl DQN checkpoint (expected format {CHECKPOINT_FORMAT})")
-    return payload
+    return load_saved(Path(path), "DQN checkpoint", "format", CHECKPOINT_FORMAT)
 
 
 def load_agent(path: str | Path, actions: Sequence[float] | None = None, *, spec: Categorical | None = None) -> QValueActor:

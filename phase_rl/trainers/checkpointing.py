@@ -28,7 +28,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from phase_rl.errors import CheckpointError, PhaseRLError
-from phase_rl.run import atomic_write, atomic_write_text
+from phase_rl.run import atomic_write, atomic_write_text, load_saved
 
 STATE_KIND = "phase_rl-training-state"
 STATE_VERSION = 1
@@ -81,21 +81,9 @@ def load_training_state(path: str | Path, map_location: str | torch.device = "cp
     """The state saved by :func:`save_training_state`, its tensors on ``map_location``;
     CheckpointError naming the file if it is missing, unreadable or not a training state of
     this version."""
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"{path}: training state not found")
-    try:
-        # our own file (RNG states, a TensorDict of the collector): not weights-only
-        payload = torch.load(path, map_location=map_location, weights_only=False)
-    except Exception as error:  # noqa: BLE001 - a truncated or foreign file
-        raise CheckpointError(f"{path}: not a readable training state ({type(error).__name__})") from None
-    if not isinstance(payload, dict) or payload.get("kind") != STATE_KIND:
-        raise CheckpointError(f"{path}: not a phase_rl training state")
-    if payload.get("version") != STATE_VERSION:
-        raise CheckpointError(
-            f"{path}: training state version {payload.get('version')}, this phase_rl reads {STATE_VERSION}"
-        )
-    return payload
+    # our own file (RNG states, a TensorDict of the collector): not weights-only
+    return load_saved(Path(path), "training state", "kind", STATE_KIND, STATE_VERSION,
+                      map_location=map_location, weights_only=False)
 
 
 # ---------------------------------------------------------------------- the config it belongs to
