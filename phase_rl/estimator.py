@@ -12,7 +12,6 @@ before the first estimate (warm-up) it is NaN.
 
 from __future__ import annotations
 
-import functools
 import math
 from dataclasses import dataclass, fields
 
@@ -118,13 +117,58 @@ def estimator_step(
     return phase, ready, new_state
 
 
-def step_function(estimator: TrainedEstimator, backend: str = "torch"):
+class EagerStep:
+    """:func:`estimator_step` run by PyTorch as it is (the ``torch`` backend, any device).
+
+    Every backend of :func:`step_function` has these methods. Its state is its own (a
+    :class:`StreamState` here, one packed tensor for ``compile``), so a caller only makes it
+    with :meth:`initial`, changes it through these methods and passes it back; :meth:`view`
+    shows it as a :class:`StreamState`. Each method returns the new state.
+    """
+
+    def __init__(self, estimator: TrainedEstimator):
+        self.estimator = estimator
+
+    def __call__(self, state, calibrated: torch.Tensor):
+        """``(phase [N], measured [N], new state)`` after one calibrated sample ``[N, 3]``."""
+        return estimator_step(self.estimator, state, calibrated)
+
+    def initial(self, n: int, device=None, calibration_samples=None):
+        """The state of ``n`` trajectories before their first sample (:meth:`StreamState.initial`)."""
+        return StreamState.initial(self.estimator, n, device, calibration_samples)
+
+    def view(self, state) -> StreamState:
+        return state
+
+    def with_frame(self, state, frame: torch.Tensor):
+        """The state with the calibration's rotation ``frame [N, 3, 3]`` (lab -> calibrated)."""
+        state.features.frame = frame.to(state.features.frame)
+        return state
+
+    def calibrated_by(self, state, rotation: torch.Tensor, samples):
+        """The state starting from a calibration fitted on ``samples`` (:meth:`FeatureState.calibrated_by`)."""
+        state.features.calibrated_by(rotation, samples)
+        return state
+
+    def reset_where(self, state, mask: torch.Tensor, calibration_samples=None):
+        """The state with the trajectories where ``mask [N]`` is True reset."""
+        state.reset_where(mask, self.estimator, calibration_samples)
+        return state
+
+    def update_where(self, state, mask: torch.Tensor, other):
+        """``other`` where ``mask [N]`` is True, ``state`` elsewhere."""
+        state.update_where(mask, other)
+        return state
+
+
+def step_function(estimator: TrainedEstimator, backend: str = "torch") -> EagerStep:
     """:func:`estimator_step` of ``estimator``, run by ``backend``: ``torch`` (eager, any device),
-    ``compile`` (``torch.compile``d on the first call, about 10 s; the fastest on a CPU) or
-    ``onnxruntime`` (the step exported to ONNX once, a few seconds; CPU). Called as
-    ``step(state, calibrated) -> (phase, measured, state)``; the same phases to float tolerance."""
+    ``compile`` (compiled ahead of time by AOTInductor per number of trajectories, 10-30 s on
+    the first call; the fastest) or ``onnxruntime`` (the step exported to ONNX once, a few
+    seconds; CPU). All have :class:`EagerStep`'s methods and give the same phases to float
+    tolerance."""
     if backend == "torch":
-        return functools.partial(estimator_step, estimator)
+        return EagerStep(estimator)
     if backend == "compile":
         from phase_rl.export import CompiledStep
 
@@ -134,7 +178,7 @@ def step_function(estimator: TrainedEstimator, backend: str = "torch"):
 
         if next(estimator.parameters()).device.type != "cpu":
             raise PhaseRLError("backend=onnxruntime runs on the CPU: load the estimator with device='cpu'")
-        return OnnxStep(onnx_bytes(estimator))
+        return OnnxStep(estimator, onnx_bytes(estimator))
     raise PhaseRLError(f"backend={backend}: not one of {', '.join(BACKENDS)}")
 
 
@@ -219,6 +263,7 @@ class OnlinePhaseEstimator:
         self.calibration_samples = int(calibration_samples)
         self.backend = backend
         self._step = step_function(estimator, backend)
+        self._device = next(estimator.parameters()).device
         self._forget(1)
 
     @classmethod
@@ -240,7 +285,7 @@ class OnlinePhaseEstimator:
     @property
     def device(self) -> torch.device:
         """Where the estimator's network (and so its state) lives; ``step`` moves samples there."""
-        return next(self.estimator.parameters()).device
+        return self._device
 
     @property
     def warmup(self) -> int:
@@ -253,29 +298,28 @@ class OnlinePhaseEstimator:
         Also runs one throwaway step of ``n`` occluded samples, so that a backend that
         compiles (``compile``) does it here and not on the first live sample."""
         self._forget(n)
-        self._step(StreamState.initial(self.estimator, self.n, self.device),
-                   torch.full((self.n, 3), float("nan"), dtype=DTYPE, device=self.device))
+        self._step(self._step.initial(self.n, self._device), torch.full((self.n, 3), float("nan"), dtype=DTYPE, device=self._device))
 
     def _forget(self, n: int) -> None:
         self.n = int(n)
         self._buffer: list[torch.Tensor] = []
         self._calibration: Calibration | None = None
-        self._state = StreamState.initial(self.estimator, self.n, self.device)
-        self.measured = torch.zeros(self.n, dtype=torch.bool, device=self.device)
+        self._state = self._step.initial(self.n, self._device)
+        self.measured = torch.zeros(self.n, dtype=torch.bool, device=self._device)
 
     def step(self, positions) -> np.ndarray | torch.Tensor:
         """Phases ``[n]`` for the next sample ``positions [n, 3]`` (metres; NaN = occluded)."""
         as_numpy = not isinstance(positions, torch.Tensor)
-        sample = torch.as_tensor(np.asarray(positions) if as_numpy else positions, dtype=torch.float64, device=self.device)
+        sample = torch.as_tensor(np.asarray(positions) if as_numpy else positions, dtype=torch.float64, device=self._device)
         if sample.shape != (self.n, 3):
             raise PhaseRLError(f"step: positions must be [{self.n}, 3] (after reset({self.n})), got {list(sample.shape)}")
         if self._calibration is None:
             self._buffer.append(sample)
             if len(self._buffer) < self.calibration_samples:
-                phase = torch.full((self.n,), float("nan"), dtype=DTYPE, device=self.device)
+                phase = torch.full((self.n,), float("nan"), dtype=DTYPE, device=self._device)
                 return phase.cpu().numpy() if as_numpy else phase
             self._calibration = Calibration.fit(torch.stack(self._buffer, 1))
-            self._state.features.calibrated_by(self._calibration.rotation, self.calibration_samples)
+            self._state = self._step.calibrated_by(self._state, self._calibration.rotation, self.calibration_samples)
             self._buffer = []
         phase, self.measured, self._state = self._step(self._state, self._calibration.apply(sample))
         return phase.cpu().numpy() if as_numpy else phase

@@ -11,8 +11,8 @@ A JSON file beside the export (``PATH.json``) holds the names, shapes, dtypes, t
 rate and the initial state of one marker; docs/export.md says how to calibrate.
 
 :class:`OnnxStep` runs an ONNX export with onnxruntime and :class:`CompiledStep` the same
-flat step through ``torch.compile``; they are the ``onnxruntime`` and ``compile`` backends of
-:func:`phase_rl.estimator.step_function`.
+step compiled by AOTInductor on a packed state; they are the ``onnxruntime`` and ``compile``
+backends of :func:`phase_rl.estimator.step_function`.
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ import json
 import logging
 import math
 import sys
+import tempfile
 import warnings
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -31,7 +32,7 @@ from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from phase_rl.errors import PhaseRLError, run_command
-from phase_rl.estimator import StreamState, estimator_step
+from phase_rl.estimator import DTYPE, EagerStep, StreamState, estimator_step
 from phase_rl.modules.estimator import TrainedEstimator
 from phase_rl.run import atomic_write, atomic_write_text
 from phase_rl.signal.features import FeatureState
@@ -138,11 +139,12 @@ def _json_values(tensor: torch.Tensor):
     return None if isinstance(values, float) and math.isnan(values) else values
 
 
-class OnnxStep:
-    """:func:`estimator_step` through onnxruntime (one thread), called like it:
-    ``step(state, calibrated [N, 3]) -> (phase [N], measured [N], new state)`` on CPU tensors."""
+class OnnxStep(EagerStep):
+    """:func:`estimator_step` through onnxruntime (one thread): the ``onnxruntime`` backend, on
+    CPU tensors; its state is a :class:`StreamState`, as the eager backend's."""
 
-    def __init__(self, model: bytes | str | Path):
+    def __init__(self, estimator: TrainedEstimator, model: bytes | str | Path):
+        super().__init__(estimator)
         try:
             import onnxruntime
         except ImportError:
@@ -162,28 +164,93 @@ class OnnxStep:
         return phase, measured, state_from_tensors(new_state)
 
 
-class CompiledStep:
-    """:func:`estimator_step` compiled by ``torch.compile`` (inductor: the feature step, LSTM
-    cell and extrapolation fused into a few C++ loops), called like it. The first call per
-    number of markers compiles (about 10 s; inductor caches the result across processes);
-    on a CPU it needs a C++ compiler."""
+class StateLayout:
+    """A :class:`StreamState` as one float32 row per trajectory, ``[N, S]``: each state tensor
+    flattened (batch first), in :data:`STATE_NAMES` order, counts and flags as floats (exact
+    up to 2**24 samples, 46 h at 100 Hz). What the ``compile`` backend passes in and out
+    instead of 17 tensors: each tensor crossing a compiled graph's boundary costs about 1 us."""
+
+    def __init__(self, template: StreamState):
+        tensors = state_tensors(template)
+        self.shapes = [t.shape[:_batch_dim(name)] + t.shape[_batch_dim(name) + 1 :] for name, t in zip(STATE_NAMES, tensors)]
+        self.dtypes = [t.dtype for t in tensors]
+        self.sizes = [math.prod(shape) for shape in self.shapes]
+
+    def pack(self, state: StreamState) -> torch.Tensor:
+        rows = [t.movedim(_batch_dim(name), 0) for name, t in zip(STATE_NAMES, state_tensors(state))]
+        return torch.cat([t.reshape(t.shape[0], -1).to(DTYPE) for t in rows], 1)
+
+    def unpack(self, packed: torch.Tensor) -> StreamState:
+        chunks = packed.split(self.sizes, 1)
+        return state_from_tensors(
+            chunk.reshape(packed.shape[0], *shape).movedim(0, _batch_dim(name)).to(dtype)
+            for name, chunk, shape, dtype in zip(STATE_NAMES, chunks, self.shapes, self.dtypes)
+        )
+
+
+class PackedStep(torch.nn.Module):
+    """:func:`estimator_step` on a packed state: ``(calibrated [N, 3], state [N, S]) ->
+    (phase [N], measured [N], state [N, S])``, for compiling."""
+
+    def __init__(self, estimator: TrainedEstimator, layout: StateLayout):
+        super().__init__()
+        self.estimator = estimator.eval()
+        self.layout = layout
+
+    def forward(self, calibrated: torch.Tensor, state: torch.Tensor):
+        phase, measured, new_state = estimator_step(self.estimator, self.layout.unpack(state), calibrated)
+        return phase, measured, self.layout.pack(new_state)
+
+
+class CompiledStep(EagerStep):
+    """:func:`estimator_step` compiled ahead of time by AOTInductor: the ``compile`` backend.
+
+    The feature step, LSTM cell and extrapolation become a few fused C++ loops around three
+    matrix products, called without Python or guards in between. Its state is one packed
+    tensor (:class:`StateLayout`). The first call for a number of trajectories compiles
+    (10-30 s; inductor caches the work on disk for later processes); on a CPU it needs a C++
+    compiler.
+    """
 
     def __init__(self, estimator: TrainedEstimator):
-        on_cpu = next(estimator.parameters()).device.type == "cpu"
-        # on a CPU, a C++ wrapper around the kernels instead of a Python one: 20 % less per step
-        self._module = torch.compile(EstimatorStep(estimator), dynamic=False, fullgraph=True,
-                                     options={"cpp_wrapper": True} if on_cpu else None)
+        super().__init__(estimator.eval())
+        device = next(estimator.parameters()).device
+        self.layout = StateLayout(StreamState.initial(estimator, 1, device))
+        self._compiled: dict[tuple[int, torch.device], object] = {}
 
-    def __call__(self, state: StreamState, calibrated: torch.Tensor):
-        # any call may (re)trace, and tracing PhaseLSTM.step reads nn.LSTM's weights, which dynamo
-        # only allows with allow_rnn; set directly, as torch._dynamo.config.patch costs ~30 us a call
-        config = torch._dynamo.config
-        allow_rnn, config.allow_rnn = config.allow_rnn, True
-        try:
-            phase, measured, *new_state = self._module(calibrated.to(torch.float32), *state_tensors(state))
-        finally:
-            config.allow_rnn = allow_rnn
-        return phase, measured, state_from_tensors(new_state)
+    def __call__(self, state: torch.Tensor, calibrated: torch.Tensor):
+        key = (state.shape[0], state.device)
+        if key not in self._compiled:
+            self._compiled[key] = self._compile(state, calibrated.to(DTYPE))
+        # the package loader's own call, without the pytree (un)flattening of AOTICompiledModel.__call__
+        phase, measured, state = self._compiled[key].run([calibrated.to(DTYPE), state])
+        return phase, measured, state
+
+    def _compile(self, state: torch.Tensor, calibrated: torch.Tensor):
+        module = PackedStep(self.estimator, self.layout)
+        with warnings.catch_warnings(), tempfile.TemporaryDirectory() as directory:
+            warnings.simplefilter("ignore")
+            program = torch.export.export(module, (calibrated, state), strict=False)
+            package = torch._inductor.aoti_compile_and_package(program, package_path=str(Path(directory) / "step.pt2"))
+            return torch._inductor.aoti_load_package(package).loader
+
+    def initial(self, n: int, device=None, calibration_samples=None) -> torch.Tensor:
+        return self.layout.pack(super().initial(n, device, calibration_samples))
+
+    def view(self, state: torch.Tensor) -> StreamState:
+        return self.layout.unpack(state)
+
+    def with_frame(self, state: torch.Tensor, frame: torch.Tensor) -> torch.Tensor:
+        return self.layout.pack(super().with_frame(self.view(state), frame))
+
+    def calibrated_by(self, state: torch.Tensor, rotation: torch.Tensor, samples) -> torch.Tensor:
+        return self.layout.pack(super().calibrated_by(self.view(state), rotation, samples))
+
+    def reset_where(self, state: torch.Tensor, mask: torch.Tensor, calibration_samples=None) -> torch.Tensor:
+        return self.update_where(state, mask, self.initial(state.shape[0], state.device, calibration_samples))
+
+    def update_where(self, state: torch.Tensor, mask: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
+        return torch.where(mask.unsqueeze(-1), other, state)
 
 
 @dataclass

@@ -60,13 +60,13 @@ def test_partial_reset_resets_only_the_masked_env():
     for _ in range(30):
         td = env.step_and_maybe_reset(td.set("action", torch.zeros(2, dtype=torch.long)))[1]
     calibration, estimator = env.transform[1], env.transform[2]
-    run_before = estimator.state.run.clone()
+    run_before = estimator.step.view(estimator.state).run.clone()
     counts_before = calibration.count.clone()
     mask = torch.tensor([[True], [False]])
     env.reset(td.set("_reset", mask))
     assert (calibration.count[0] == 1).all() and torch.equal(calibration.count[1], counts_before[1])
     m = calibration.count.shape[1]
-    assert (estimator.state.run[:m] == 0).all() and torch.equal(estimator.state.run[m:], run_before[m:])
+    assert (estimator.step.view(estimator.state).run[:m] == 0).all() and torch.equal(estimator.step.view(estimator.state).run[m:], run_before[m:])
 
 
 def test_motion_synthesis_follows_the_reference_shape():

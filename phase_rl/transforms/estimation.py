@@ -21,7 +21,7 @@ from torchrl.data import Binary, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from phase_rl.errors import PhaseRLError
-from phase_rl.estimator import StreamState, step_function
+from phase_rl.estimator import step_function
 from phase_rl.modules.estimator import TrainedEstimator
 from phase_rl.signal.calibration import Calibration
 from phase_rl.signal.motion import motion_from_phase, reference_parameters
@@ -181,28 +181,35 @@ class PhaseEstimator(_PerSampleTransform):
         self.estimator = estimator.eval()
         self.calibration_samples = int(calibration_samples)  # the CalibrationBuffer's l: what its calibration is worth
         self.step = step_function(self.estimator, backend)  # estimator_step: eager, compiled or through onnxruntime
-        self.state: StreamState | None = None
+        self.state = None  # the backend's state of the B x M oscillators
+        self._state_of = None  # (rows, device) of that state
+        self._frame = None  # the calibration rotations the state holds
 
     def reset_state(self, mask: torch.Tensor, tensordict: TensorDictBase) -> None:
         calibrated = tensordict.get(self.in_keys[0])
         shape, dev = calibrated.shape[:-1], calibrated.device
         if next(self.estimator.parameters()).device != dev:
             self.estimator.to(dev)  # the network runs where the td is (cfg.device loads it there already)
-        if self.state is None or self.state.run.numel() != shape.numel() or self.state.run.device != dev:
-            self.state = StreamState.initial(self.estimator, shape.numel(), dev, self.calibration_samples)
+        if self.state is None or self._state_of != (shape.numel(), dev):
+            self.state = self.step.initial(shape.numel(), dev, self.calibration_samples)
+            self._state_of = (shape.numel(), dev)
         rows = mask.to(dev).unsqueeze(-1).expand(shape).reshape(-1)
-        self.state.reset_where(rows, self.estimator, self.calibration_samples)
+        self.state = self.step.reset_where(self.state, rows, self.calibration_samples)
+        self._frame = None
 
     def advance(self, tensordict: TensorDictBase, rows: torch.Tensor | None) -> TensorDictBase:
         calibrated = tensordict.get(self.in_keys[0])
         if self.state is None:
             self.reset_state(reset_mask(None, tensordict.batch_size, tensordict.device), tensordict)
-        self.state.features.frame = tensordict.get(self.in_keys[1]).reshape(-1, 3, 3)
+        frame = tensordict.get(self.in_keys[1])
+        if frame is not self._frame:  # (CalibrationBuffer writes new rotations only when a buffer fills)
+            self.state = self.step.with_frame(self.state, frame.reshape(-1, 3, 3))
+            self._frame = frame
         phase, _, state = self.step(self.state, calibrated.reshape(-1, 3))
         if rows is None:
             self.state = state
         else:
-            self.state.update_where(rows.unsqueeze(-1).expand(calibrated.shape[:-1]).reshape(-1), state)
+            self.state = self.step.update_where(self.state, rows.unsqueeze(-1).expand(calibrated.shape[:-1]).reshape(-1), state)
         phase = phase.reshape(calibrated.shape[:-1])
         tensordict.set(self.out_keys[0], torch.nan_to_num(phase, nan=0.0))
         tensordict.set(self.out_keys[1], torch.isfinite(phase))
