@@ -202,6 +202,17 @@ class PackedStep(torch.nn.Module):
         return phase, measured, self.layout.pack(new_state)
 
 
+def aot_compile(module: torch.nn.Module, example_inputs: tuple[torch.Tensor, ...]):
+    """``module`` compiled ahead of time by AOTInductor for inputs shaped as ``example_inputs``;
+    returns the package loader, called as ``loader.run([inputs]) -> [outputs]`` (the call of
+    ``AOTICompiledModel`` without its pytree (un)flattening, a few us per tensor)."""
+    with warnings.catch_warnings(), tempfile.TemporaryDirectory() as directory:
+        warnings.simplefilter("ignore")
+        program = torch.export.export(module, example_inputs, strict=False)
+        package = torch._inductor.aoti_compile_and_package(program, package_path=str(Path(directory) / "graph.pt2"))
+        return torch._inductor.aoti_load_package(package).loader
+
+
 class CompiledStep(EagerStep):
     """:func:`estimator_step` compiled ahead of time by AOTInductor: the ``compile`` backend.
 
@@ -221,18 +232,9 @@ class CompiledStep(EagerStep):
     def __call__(self, state: torch.Tensor, calibrated: torch.Tensor):
         key = (state.shape[0], state.device)
         if key not in self._compiled:
-            self._compiled[key] = self._compile(state, calibrated.to(DTYPE))
-        # the package loader's own call, without the pytree (un)flattening of AOTICompiledModel.__call__
+            self._compiled[key] = aot_compile(PackedStep(self.estimator, self.layout), (calibrated.to(DTYPE), state))
         phase, measured, state = self._compiled[key].run([calibrated.to(DTYPE), state])
         return phase, measured, state
-
-    def _compile(self, state: torch.Tensor, calibrated: torch.Tensor):
-        module = PackedStep(self.estimator, self.layout)
-        with warnings.catch_warnings(), tempfile.TemporaryDirectory() as directory:
-            warnings.simplefilter("ignore")
-            program = torch.export.export(module, (calibrated, state), strict=False)
-            package = torch._inductor.aoti_compile_and_package(program, package_path=str(Path(directory) / "step.pt2"))
-            return torch._inductor.aoti_load_package(package).loader
 
     def initial(self, n: int, device=None, calibration_samples=None) -> torch.Tensor:
         return self.layout.pack(super().initial(n, device, calibration_samples))

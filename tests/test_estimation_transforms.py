@@ -78,3 +78,46 @@ def test_motion_synthesis_follows_the_reference_shape():
     x = motion_from_phase(phase, alpha, beta, noise=0.0)
     recovered = torch.atan2((x[:, 1] - alpha[1].float()) / beta[1].float(), (x[:, 0] - alpha[0].float()) / beta[0].float())
     assert circular_error(recovered, phase).max() < 1e-5
+
+
+def test_compiled_decision_decides_as_the_chain_and_the_actor():
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from phase_rl.modules.qnet import load_agent, shipped_checkpoint
+    from phase_rl.transforms.decision import CompiledDecision
+
+    actor = load_agent(shipped_checkpoint("group1"))
+    chained, fused = chain_env(2, untrained(), backend="compile"), chain_env(2, untrained(), backend="compile")
+    decision = CompiledDecision(fused, actor)
+    base_keys = list(fused.base_env.observation_spec.keys())
+    compared = 0
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        td, sample = chained.reset(), fused.reset()
+        action = actor(sample.clone())["action"]  # the reset's output is transformed already
+        for step in range(120):
+            decided = actor(td)
+            if step > 0:
+                torch.testing.assert_close(decision.observation, decided["observation"], atol=1e-5, rtol=0)
+                top2 = decided["action_value"].topk(2, -1).values
+                clear = (top2[:, 0] - top2[:, 1]) > 1e-4  # a near-tie may go either way at float precision
+                assert torch.equal(action[clear], decided["action"][clear])
+                compared += int(clear.sum())
+            td = chained.step(decided)["next"]
+            sample = fused.base_env.step(sample.select(*base_keys).set("action", decided["action"]))["next"]
+            action = decision(sample)
+    assert decision._compiled, "the buffers filled, so the fused graph ran"
+    assert compared > 200
+    phases = [t.step.view(t.state).phase for t in (chained.transform[2], fused.transform[2])]
+    torch.testing.assert_close(phases[1], phases[0], atol=1e-5, rtol=0)
+
+
+def test_compiled_decision_refuses_another_chain():
+    from phase_rl.errors import PhaseRLError
+    from phase_rl.modules.qnet import load_agent, shipped_checkpoint
+    from phase_rl.transforms.decision import CompiledDecision
+
+    with pytest.raises(PhaseRLError, match="transforms.backend=compile"):
+        CompiledDecision(chain_env(1, untrained(), backend="torch"), load_agent(shipped_checkpoint("group1")))
+    true_phase = TransformedEnv(KuramotoEnv(batch_size=[1], seed=3, **GROUP1), SyncObservation())
+    with pytest.raises(PhaseRLError, match="estimated_phase chain"):
+        CompiledDecision(true_phase, load_agent(shipped_checkpoint("group1")))

@@ -24,14 +24,19 @@ def reference_parameters(positions: torch.Tensor) -> tuple[torch.Tensor, torch.T
     return alpha, beta
 
 
+def ellipse_from_phase(phase: torch.Tensor, alpha: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:
+    """Noise-free positions ``[..., 3]`` for phases ``[...]``."""
+    alpha, beta = alpha.to(phase), beta.to(phase)
+    return torch.stack(
+        [alpha[0] + beta[0] * torch.cos(phase), alpha[1] + beta[1] * torch.sin(phase), alpha[2].expand_as(phase)], -1
+    )
+
+
 def motion_from_phase(
     phase: torch.Tensor, alpha: torch.Tensor, beta: torch.Tensor, noise: float, generator: torch.Generator | None = None
 ) -> torch.Tensor:
     """Positions ``[..., 3]`` for phases ``[...]``; ``noise`` is the std in metres."""
-    alpha, beta = alpha.to(phase), beta.to(phase)
-    clean = torch.stack(
-        [alpha[0] + beta[0] * torch.cos(phase), alpha[1] + beta[1] * torch.sin(phase), alpha[2].expand_as(phase)], -1
-    )
+    clean = ellipse_from_phase(phase, alpha, beta)
     if noise > 0:
         clean = clean + noise * torch.randn(clean.shape, generator=generator, dtype=clean.dtype, device=clean.device)
     return clean

@@ -76,7 +76,7 @@ class MotionSynthesis(_PerSampleTransform):
         self.seed = int(seed)
         self.generator = torch.Generator().manual_seed(seed)
 
-    def _generator_on(self, device: torch.device) -> torch.Generator:
+    def generator_on(self, device: torch.device) -> torch.Generator:
         # the noise is drawn on the phases' device: a generator there, seeded ``seed`` (on CPU
         # the draws are the ones of the CPU generator made in __init__, bit for bit)
         if self.generator.device != device:
@@ -85,7 +85,7 @@ class MotionSynthesis(_PerSampleTransform):
 
     def advance(self, tensordict: TensorDictBase, rows: torch.Tensor | None) -> TensorDictBase:
         phase = tensordict.get(self.in_keys[0])
-        self._generator_on(phase.device)
+        self.generator_on(phase.device)
         tensordict.set(self.out_keys[0], motion_from_phase(phase.float(), self.alpha, self.beta, self.noise_m, self.generator))
         return tensordict
 
@@ -183,7 +183,7 @@ class PhaseEstimator(_PerSampleTransform):
         self.step = step_function(self.estimator, backend)  # estimator_step: eager, compiled or through onnxruntime
         self.state = None  # the backend's state of the B x M oscillators
         self._state_of = None  # (rows, device) of that state
-        self._frame = None  # the calibration rotations the state holds
+        self.frame = None  # the calibration rotations the state holds (the tensor CalibrationBuffer wrote)
 
     def reset_state(self, mask: torch.Tensor, tensordict: TensorDictBase) -> None:
         calibrated = tensordict.get(self.in_keys[0])
@@ -195,16 +195,16 @@ class PhaseEstimator(_PerSampleTransform):
             self._state_of = (shape.numel(), dev)
         rows = mask.to(dev).unsqueeze(-1).expand(shape).reshape(-1)
         self.state = self.step.reset_where(self.state, rows, self.calibration_samples)
-        self._frame = None
+        self.frame = None
 
     def advance(self, tensordict: TensorDictBase, rows: torch.Tensor | None) -> TensorDictBase:
         calibrated = tensordict.get(self.in_keys[0])
         if self.state is None:
             self.reset_state(reset_mask(None, tensordict.batch_size, tensordict.device), tensordict)
         frame = tensordict.get(self.in_keys[1])
-        if frame is not self._frame:  # (CalibrationBuffer writes new rotations only when a buffer fills)
+        if frame is not self.frame:  # (CalibrationBuffer writes new rotations only when a buffer fills)
             self.state = self.step.with_frame(self.state, frame.reshape(-1, 3, 3))
-            self._frame = frame
+            self.frame = frame
         phase, _, state = self.step(self.state, calibrated.reshape(-1, 3))
         if rows is None:
             self.state = state

@@ -2,7 +2,8 @@
 
 Run: python -m pytest tests/benchmarks -m benchmark
 Floors (issues): ``OnlinePhaseEstimator.step`` for 8 trajectories <= 100 us median;
-one decision (synthesis + calibration + estimator + DQN, B = 1, M = 8) <= 200 us median;
+one decision (synthesis + calibration + estimator + DQN, B = 1, M = 8) <= 200 us median (the
+TorchRL chain and the actor as they are, and fused into one graph by ``CompiledDecision``);
 env with the full chain, B = 256, M = 8, >= 1e5 oscillator-steps/s.
 Baseline measured in the same run: one bare ``torch.nn.LSTMCell`` step of the same size
 (the floor any LSTM estimator pays).
@@ -135,6 +136,23 @@ def test_one_decision_b1_m8(benchmark, backend):
     median, p99 = _median_us(benchmark), _p99_us(benchmark)
     print(f"\none decision (synthesis + calibration + LSTM + DQN), B=1, M=8, backend={backend}: "
           f"{median:.1f} us median, {p99:.1f} us p99")
+
+
+def test_one_decision_b1_m8_compiled_graph(benchmark):
+    """The same decision through ``CompiledDecision``: the chain and the policy fused into one
+    AOTInductor graph (its compilation happens in the warm-up, outside the timing)."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from phase_rl.transforms.decision import CompiledDecision
+
+    env, actor, td = _warmed_up_decision("compile")
+    decision = CompiledDecision(env, actor)
+    sample = td.select(*env.base_env.observation_spec.keys())
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        decision(sample)
+        benchmark(decision, sample)
+    median, p99 = _median_us(benchmark), _p99_us(benchmark)
+    print(f"\none decision as one compiled graph, B=1, M=8: {median:.1f} us median, {p99:.1f} us p99")
 
 
 @pytest.mark.parametrize("backend", BACKENDS)

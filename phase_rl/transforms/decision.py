@@ -1,0 +1,98 @@
+"""One closed-loop decision as one compiled graph: the estimated-phase chain and the DQN policy.
+
+    phase, omega [B, M] -> synthesis -> calibration -> estimator -> sync observation -> Q-net -> action [B]
+
+:class:`CompiledDecision` runs what ``actor(env.transform(sample))`` runs on an env made with
+``transforms=estimated_phase``: the same functions (``ellipse_from_phase``,
+``Calibration.apply``, ``estimator_step``, ``sync_observation``, the agent's MLP), the same
+noise draws and the same transform states, which it advances so that the env can go on
+stepping through its chain. Once every calibration buffer is full they are fused by
+AOTInductor into one graph, called with no Python between the stages; before that (and
+after a reset, until the buffers are full again) it runs the chain and the actor as they are.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs import Compose, TransformedEnv
+from torchrl.modules import QValueActor
+
+from phase_rl.errors import PhaseRLError
+from phase_rl.estimator import estimator_step
+from phase_rl.export import CompiledStep, StateLayout, aot_compile
+from phase_rl.modules.estimator import TrainedEstimator
+from phase_rl.signal.calibration import Calibration
+from phase_rl.signal.motion import ellipse_from_phase
+from phase_rl.transforms.estimation import CalibrationBuffer, MotionSynthesis, PhaseEstimator
+from phase_rl.transforms.sync_observation import SyncObservation, sync_observation
+
+
+class DecisionGraph(torch.nn.Module):
+    """``(phase, omega [B, M], noise [B, M, 3], centre [B, M, 3], rotation [B, M, 3, 3], state
+    [B M, S]) -> (action [B], observation [B, 3], state)``, every buffer full; ``noise`` is the
+    synthesis's standard-normal draw."""
+
+    def __init__(self, synthesis: MotionSynthesis, estimator: TrainedEstimator, layout: StateLayout,
+                 qnet: torch.nn.Module, controlled: int):
+        super().__init__()
+        self.register_buffer("alpha", synthesis.alpha.clone())
+        self.register_buffer("beta", synthesis.beta.clone())
+        self.noise_m = synthesis.noise_m
+        self.estimator = estimator
+        self.layout = layout
+        self.qnet = qnet
+        self.controlled = controlled
+
+    def forward(self, phase, omega, noise, centre, rotation, state):
+        position = ellipse_from_phase(phase.float(), self.alpha, self.beta) + self.noise_m * noise  # MotionSynthesis
+        calibrated = Calibration(centre, rotation, None).apply(position.double()).float()  # CalibrationBuffer
+        phase_est, _, state = estimator_step(self.estimator, self.layout.unpack(state), calibrated.reshape(-1, 3))
+        phase_est = torch.nan_to_num(phase_est.reshape(phase.shape), nan=0.0)  # PhaseEstimator
+        observation = sync_observation(phase_est, omega, self.controlled)  # SyncObservation
+        return self.qnet(observation).argmax(-1), observation, self.layout.pack(state)  # QValueActor, categorical
+
+
+class CompiledDecision:
+    """``decision(sample) -> action [B]`` for a sample of the base env (``phase``, ``omega``).
+
+    ``env`` must carry the ``estimated_phase`` chain (MotionSynthesis -> CalibrationBuffer ->
+    PhaseEstimator -> SyncObservation) with ``transforms.backend=compile``, and ``actor`` be a
+    categorical ``QValueActor`` reading its observation. The graph compiles on the first fused
+    call (10-30 s).
+    """
+
+    def __init__(self, env: TransformedEnv, actor: QValueActor):
+        transforms = list(env.transform) if isinstance(env.transform, Compose) else [env.transform]
+        kinds = [type(t) for t in transforms]
+        if kinds != [MotionSynthesis, CalibrationBuffer, PhaseEstimator, SyncObservation]:
+            raise PhaseRLError(f"CompiledDecision: needs the estimated_phase chain, the env has {[k.__name__ for k in kinds]}")
+        self.synthesis, self.buffer, self.estimation, self.sync = transforms
+        if not isinstance(self.estimation.step, CompiledStep):
+            raise PhaseRLError("CompiledDecision: needs transforms.backend=compile (the estimator's packed state)")
+        if self.sync.phase_key != self.estimation.out_keys[0] or actor.in_keys != [self.sync.out_key]:
+            raise PhaseRLError("CompiledDecision: the actor must read the sync observation of phase_est")
+        self.env, self.actor = env, actor
+        self.graph = DecisionGraph(self.synthesis, self.estimation.estimator, self.estimation.step.layout,
+                                   actor[0].module, self.sync.controlled).eval()
+        self._compiled: dict[tuple, object] = {}
+        self.observation: torch.Tensor | None = None  # the agent's last observation [B, 3], for logging
+
+    @torch.no_grad()
+    def __call__(self, sample: TensorDictBase) -> torch.Tensor:
+        if self.estimation.state is None or not self.buffer.all_full or self.buffer.rotation is not self.estimation.frame:
+            decided = self.actor(self.env.transform(sample.copy()))  # still calibrating: the chain itself
+            self.observation = decided.get(self.sync.out_key)
+            return decided.get("action")
+        phase, omega = sample.get(self.synthesis.in_keys[0]), sample.get(self.sync.omega_key)
+        shape = (*phase.shape, 3)
+        if self.synthesis.noise_m > 0:  # the draw MotionSynthesis makes, from its generator
+            noise = torch.randn(shape, generator=self.synthesis.generator_on(phase.device), device=phase.device)
+        else:
+            noise = torch.zeros(shape, device=phase.device)
+        inputs = [phase, omega, noise, self.buffer.calibration.centre, self.buffer.calibration.rotation, self.estimation.state]
+        key = (phase.shape, phase.device)
+        if key not in self._compiled:
+            self._compiled[key] = aot_compile(self.graph, tuple(inputs))
+        action, self.observation, self.estimation.state = self._compiled[key].run(inputs)
+        return action
