@@ -54,19 +54,23 @@ def test_phase_estimator_in_the_env_equals_the_offline_evaluation(backend):
     assert (online[~valid] == 0).all()
 
 
-def test_partial_reset_resets_only_the_masked_env():
-    env = chain_env(2, untrained())
+@pytest.mark.parametrize("backend", ["torch", "compile"])
+def test_partial_reset_resets_only_the_masked_env(backend):
+    env = chain_env(2, untrained(), backend=backend)
     td = env.reset()
     for _ in range(30):
         td = env.step_and_maybe_reset(td.set("action", torch.zeros(2, dtype=torch.long)))[1]
     calibration, estimator = env.transform[1], env.transform[2]
-    run_before = estimator.step.view(estimator.state).run.clone()
+    before = estimator.step.view(estimator.state)
+    run_before, hidden_before = before.run.clone(), before.hidden.clone()  # (the torch backend resets in place)
     counts_before = calibration.count.clone()
     mask = torch.tensor([[True], [False]])
     env.reset(td.set("_reset", mask))
     assert (calibration.count[0] == 1).all() and torch.equal(calibration.count[1], counts_before[1])
     m = calibration.count.shape[1]
-    assert (estimator.step.view(estimator.state).run[:m] == 0).all() and torch.equal(estimator.step.view(estimator.state).run[m:], run_before[m:])
+    after = estimator.step.view(estimator.state)
+    assert (run_before[:m] > 0).all() and (after.run[:m] == 0).all() and torch.equal(after.run[m:], run_before[m:])
+    assert (after.hidden[:, :m] == 0).all() and torch.equal(after.hidden[:, m:], hidden_before[:, m:])
 
 
 def test_motion_synthesis_follows_the_reference_shape():

@@ -125,3 +125,22 @@ def test_bad_format_and_missing_checkpoint_fail_in_one_line_and_write_nothing(tm
     assert list(tmp_path.iterdir()) == []
     with pytest.raises(Exception, match="backend=tpu"):
         OnlinePhaseEstimator.from_checkpoint(backend="tpu")
+
+
+def test_packed_state_holds_every_state_tensor_exactly():
+    """The compile backend's one-tensor state: unpacking a packed state gives back every
+    tensor of the StreamState, with its shape and dtype (counts, flags and NaN included)."""
+    from phase_rl.estimator import StreamState, estimator_step
+    from phase_rl.export import STATE_NAMES, StateLayout, state_tensors
+
+    estimator = TrainedEstimator.load()
+    state = StreamState.initial(estimator, 3, "cpu", calibration_samples=20)
+    for sample in torch.randn(40, 3, 3) * 0.1:
+        _, _, state = estimator_step(estimator, state, sample)
+    state.features.gap[1] = 123_456  # a long occlusion
+    layout = StateLayout(StreamState.initial(estimator, 1, "cpu"))
+    packed = layout.pack(state)
+    assert packed.shape[0] == 3 and packed.dtype == torch.float32
+    for name, original, restored in zip(STATE_NAMES, state_tensors(state), state_tensors(layout.unpack(packed))):
+        assert restored.shape == original.shape and restored.dtype == original.dtype, name
+        assert torch.equal(restored.nan_to_num(-7.0), original.nan_to_num(-7.0)), name
