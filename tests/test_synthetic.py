@@ -381,3 +381,18 @@ def test_adding_groups_keeps_the_split_of_the_existing_groups():
         kept = [t.name for t in large_split[name] if t.group in (1, 2, 3)]
         assert kept == [t.name for t in small_split[name]]
     assert any(t.group in (4, 5) for t in large_split["val"])
+
+
+def test_sinusoidal_groups_move_near_sinusoidally_and_regularly(small):
+    """Their waveform departures, period jitter and tempo drift shrink by one factor <= 0.2;
+    every other group is bit-identical to the data without them."""
+    steady = synthetic.generate(replace(SMALL, sinusoidal_groups=[2]))
+    for plain, regular in zip(small, steady):
+        if plain.group == 1:
+            assert np.array_equal(plain.positions, regular.positions, equal_nan=True)
+            continue
+        scale = synthetic.SINUSOIDAL_SCALE
+        assert regular.extra["period_jitter"] <= scale * plain.extra["period_jitter"] + 1e-12
+        assert np.abs(regular.extra["harmonics"]).sum() <= scale * np.abs(plain.extra["harmonics"]).sum() * 1.3 + 1e-3
+        tempo = lambda t: np.diff(t.extra["latent_phase"])  # noqa: E731 (phase increments per sample)
+        assert np.std(tempo(regular)) < 0.5 * np.std(tempo(plain))

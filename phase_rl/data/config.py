@@ -36,7 +36,7 @@ class SyntheticConfig:
     tempo_consensus: float = 0.9  # coupled trials: weight of the group tempo in each participant's frequency
     gap_trial_fraction: float = 0.3
     gap_s: list[float] = field(default_factory=lambda: [0.05, 0.5])
-    sinusoidal_groups: list[int] = field(default_factory=list)  # groups (1-based) of near-sinusoidal movers
+    sinusoidal_groups: list[int] = field(default_factory=list)  # groups (1-based) of near-sinusoidal, regular movers
 
 
 @dataclass

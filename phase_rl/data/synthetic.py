@@ -19,9 +19,11 @@ and the same qualitative features. Every trajectory is built from a latent phase
 * **Secondary components.** ``y, z`` are ellipse (``sin psi``) / arc (``cos 2 psi``)
   components scaled so that PC1 holds the drawn share of the variance (0.90-0.99),
   including the centre drift and the sensor noise.
-* **Near-sinusoidal movers.** In ``cfg.sinusoidal_groups`` each participant's harmonics,
-  stroke asymmetry and dwell are scaled by ``U(0, 0.2)``: movements close to the pure
-  ellipse that the closed loop's motion synthesis draws (none in the default dataset).
+* **Near-sinusoidal, regular movers.** In ``cfg.sinusoidal_groups`` each participant's
+  harmonics, stroke asymmetry and dwell, and also their period jitter, cycle-to-cycle
+  amplitude jitter and tempo drift, are scaled by one factor ``U(0, 0.2)``: movements close
+  to the pure, steady ellipse that the closed loop's motion synthesis draws (none in the
+  default dataset).
 * **Recording.** Slow drift of the movement centre, white sensor noise, a random 3-D
   rotation (PC1 sign convention of phase_rl.signal.calibration kept: the movement axis's
   largest component is positive) and position offset, occlusion gaps (NaN rows).
@@ -46,13 +48,13 @@ from phase_rl.data.config import SyntheticConfig
 from phase_rl.data.trajectory import Trajectory
 from phase_rl.errors import PhaseRLError
 
-GENERATOR_VERSION = 1  # bump when the generated data change (part of the cache key)
+GENERATOR_VERSION = 2  # bump when the generated data change (part of the cache key)
 
 COUPLED_CONDITIONS = ("coupled",)
 UNCOUPLED_CONDITIONS = ("blinded",)
 
 BURN_IN_S = 10.0
-SINUSOIDAL_SCALE = 0.2  # participants of cfg.sinusoidal_groups keep at most this share of their waveform's departures
+SINUSOIDAL_SCALE = 0.2  # participants of cfg.sinusoidal_groups keep at most this share of their departures from a steady sinusoid
 _TWO_PI = 2.0 * math.pi
 # Spawn-key tags of the three seed levels.
 _PARTICIPANT, _SESSION, _TRAJECTORY = 1, 2, 3
@@ -292,6 +294,7 @@ class _Participant:
     z_phase: float
     rotation: np.ndarray
     station: np.ndarray
+    irregularity: float = 1.0  # scale of the period jitter, amplitude jitter and tempo drift (< 1: a regular mover)
 
 
 def _participant(cfg: SyntheticConfig, g: int, p: int) -> _Participant:
@@ -320,10 +323,13 @@ def _participant(cfg: SyntheticConfig, g: int, p: int) -> _Participant:
     direction /= np.linalg.norm(direction)
     span = cfg.offset_m[1] - cfg.offset_m[0]
     station = direction * rng.uniform(cfg.offset_m[0] + 0.05 * span, cfg.offset_m[1] - 0.05 * span)
+    irregularity = 1.0
     if g + 1 in cfg.sinusoidal_groups:  # drawn last, so that the other traits stay the same
-        shape = shape.scaled(rng.uniform(0.0, SINUSOIDAL_SCALE))
+        irregularity = rng.uniform(0.0, SINUSOIDAL_SCALE)
+        shape = shape.scaled(irregularity)
+        jitter *= irregularity
     return _Participant(
-        frequency, amplitude, shape, jitter, share, ellipse, sec_phase, z_weight, z_phase, rotation, station
+        frequency, amplitude, shape, jitter, share, ellipse, sec_phase, z_weight, z_phase, rotation, station, irregularity
     )
 
 
@@ -383,7 +389,7 @@ def _trial_draw(cfg: SyntheticConfig, part: _Participant, key: tuple[int, ...], 
     shape = _Shape(h2=h2, a2=a2, h3=h3, a3=a3, asym=asym, dwell=_dwell_coefficient(dwell)).normalise()
     jitter = part.period_jitter
     period_factors = np.clip(1.0 + jitter * rng.standard_normal(cycles), 1.0 - 3.0 * jitter, 1.0 + 3.0 * jitter)
-    level = rng.uniform(0.5, 1.0) * cfg.amplitude_jitter
+    level = rng.uniform(0.5, 1.0) * cfg.amplitude_jitter * part.irregularity
     amplitude_factors = 1.0 + level * rng.uniform(-1.0, 1.0, cycles + 1)
     drift = _unit_noise(rng, total, cfg.rate, knot_s=8.0)
     phase0 = rng.uniform(0.0, _TWO_PI)
@@ -575,6 +581,7 @@ def generate(cfg: SyntheticConfig | None = None) -> list[Trajectory]:
             freq = tempo**w * freq ** (1.0 - w)
             drift = w * session.tempo_drift[None, :] + (1.0 - w) * drift
             coupling[row] = cfg.coupling
+        drift = drift * np.array([parts[g, p].irregularity for p in range(n_p)])[:, None]
         rad = _TWO_PI * freq[:, None] * (1.0 + cfg.frequency_drift * drift)
         omega[row, :, :total] = rad
         omega[row, :, total:] = rad[:, -1:]
