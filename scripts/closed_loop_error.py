@@ -1,0 +1,54 @@
+"""Where the closed loop's phase error comes from: per oscillator and over time.
+
+    python scripts/closed_loop_error.py [overrides ...]     # e.g. transforms.checkpoint=PATH
+
+Runs the estimated-phase rollouts of ``+experiment=closed_loop`` (the shipped DQN agents,
+5 trials x 30 s, seed 1000) and prints, per group, the mean estimation error of each
+oscillator (the agent's last), of the first 5 s and of the rest, and its course over the
+first 10 s in 0.5 s bins.
+"""
+
+from __future__ import annotations
+
+import sys
+from types import SimpleNamespace
+
+import torch
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+import phase_rl.config  # noqa: F401 (registers the config schema)
+from phase_rl.envs import make_env
+from phase_rl.modules.qnet import load_agent
+from phase_rl.signal.circular import circular_error
+from phase_rl.train import CONF_DIR
+from phase_rl.trainers.closed_loop import with_transforms
+from phase_rl.trainers.dqn_eval import checkpoint_for, group_env_config, rollout
+
+RATE = 100
+
+
+def main(overrides: list[str]) -> None:
+    torch.set_num_threads(1)
+    with initialize_config_dir(CONF_DIR, version_base="1.3"):
+        cfg = compose("config", overrides=["+experiment=closed_loop", *overrides])
+    run = SimpleNamespace(artifacts={})  # no run directory: shipped or configured checkpoints only
+    trials = cfg.trainer.dqn_eval
+    for group in trials.groups:
+        env_cfg = OmegaConf.create(OmegaConf.to_container(group_env_config(cfg, group), resolve=True))
+        env_cfg.episode_length_s = float(trials.duration_s)
+        actor = load_agent(checkpoint_for(cfg, run, group), actions=env_cfg.actions)
+        env = make_env(with_transforms(cfg, run, env_cfg, "estimated_phase"), batch_size=[trials.trials],
+                       device=cfg.device, seed=trials.seed)
+        steps = rollout(env, actor, trials.duration_s, trials.seed)["next"]
+        error = circular_error(steps["phase_est"].double(), steps["phase"].double())  # [trials, T, M]
+        error = torch.where(steps["phase_est_valid"], error, torch.nan)
+        start = 5 * RATE
+        print(f"{group}: per oscillator {[round(float(e), 3) for e in error.nanmean((0, 1))]}; "
+              f"first 5 s {float(error[:, :start].nanmean()):.3f}, after {float(error[:, start:].nanmean()):.3f} rad")
+        course = [round(float(error[:, t : t + RATE // 2].nanmean()), 3) for t in range(0, 10 * RATE, RATE // 2)]
+        print(f"  first 10 s, per 0.5 s: {course}")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
