@@ -296,3 +296,19 @@ def test_experiment_configs_compose():
         assert cfg.trainer.dqn.checkpoint is None  # training never overwrites the shipped agent by default
     cfg = composed("+experiment=dqn_eval")
     assert list(cfg.stages) == ["dqn_eval"] and list(cfg.trainer.dqn_eval.groups) == ["group1", "group2"]
+
+
+def test_closed_loop_chains_keep_the_runs_transforms_overrides():
+    """+experiment=closed_loop transforms.calibration_samples=20 runs its estimated chain with
+    l = 20: the chain files set only what makes the chain."""
+    from types import SimpleNamespace
+
+    from phase_rl.trainers.closed_loop import with_transforms
+
+    cfg = composed("+experiment=closed_loop", "transforms.calibration_samples=20", "transforms.backend=compile")
+    run = SimpleNamespace(artifacts={})
+    estimated = with_transforms(cfg, run, cfg.env, "estimated_phase").transforms
+    assert (estimated.name, estimated.phase_key, estimated.estimated) == ("estimated_phase", "phase_est", True)
+    assert (estimated.calibration_samples, estimated.backend) == (20, "compile")
+    true = with_transforms(cfg, run, cfg.env, "true_phase").transforms
+    assert (true.name, true.phase_key, true.estimated) == ("true_phase", "phase", False)
