@@ -230,10 +230,11 @@ class CompiledStep(EagerStep):
         self._compiled: dict[tuple[int, torch.device], object] = {}
 
     def __call__(self, state: torch.Tensor, calibrated: torch.Tensor):
+        inputs = [calibrated.to(DTYPE), state]
         key = (state.shape[0], state.device)
         if key not in self._compiled:
-            self._compiled[key] = aot_compile(PackedStep(self.estimator, self.layout), (calibrated.to(DTYPE), state))
-        phase, measured, state = self._compiled[key].run([calibrated.to(DTYPE), state])
+            self._compiled[key] = aot_compile(PackedStep(self.estimator, self.layout), tuple(inputs))
+        phase, measured, state = self._compiled[key].run(inputs)
         return phase, measured, state
 
     def initial(self, n: int, device=None, calibration_samples=None) -> torch.Tensor:

@@ -15,15 +15,11 @@ from types import SimpleNamespace
 
 import torch
 from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf
 
 import phase_rl.config  # noqa: F401 (registers the config schema)
-from phase_rl.envs import make_env
-from phase_rl.modules.qnet import load_agent
 from phase_rl.signal.circular import circular_error
 from phase_rl.train import CONF_DIR
-from phase_rl.trainers.closed_loop import with_transforms
-from phase_rl.trainers.dqn_eval import checkpoint_for, group_env_config, rollout
+from phase_rl.trainers.closed_loop import group_rollouts
 
 RATE = 100
 
@@ -33,14 +29,8 @@ def main(overrides: list[str]) -> None:
     with initialize_config_dir(CONF_DIR, version_base="1.3"):
         cfg = compose("config", overrides=["+experiment=closed_loop", *overrides])
     run = SimpleNamespace(artifacts={})  # no run directory: shipped or configured checkpoints only
-    trials = cfg.trainer.dqn_eval
-    for group in trials.groups:
-        env_cfg = OmegaConf.create(OmegaConf.to_container(group_env_config(cfg, group), resolve=True))
-        env_cfg.episode_length_s = float(trials.duration_s)
-        actor = load_agent(checkpoint_for(cfg, run, group), actions=env_cfg.actions)
-        env = make_env(with_transforms(cfg, run, env_cfg, "estimated_phase"), batch_size=[trials.trials],
-                       device=cfg.device, seed=trials.seed)
-        steps = rollout(env, actor, trials.duration_s, trials.seed)["next"]
+    for group in cfg.trainer.dqn_eval.groups:
+        steps = group_rollouts(cfg, run, group, chains=("estimated_phase",))["estimated_phase"]["next"]
         error = circular_error(steps["phase_est"].double(), steps["phase"].double())  # [trials, T, M]
         error = torch.where(steps["phase_est_valid"], error, torch.nan)
         start = 5 * RATE

@@ -47,17 +47,25 @@ def with_transforms(cfg: DictConfig, run: Run, env_cfg: DictConfig, transforms: 
     return out
 
 
+def group_rollouts(cfg: DictConfig, run: Run, group: str, chains=("true_phase", "estimated_phase")) -> dict:
+    """The trials of ``group``'s agent (``cfg.trainer.dqn_eval``: trials, duration, seed), one
+    rollout ``[trials, T]`` per transform chain, on the same seeds."""
+    ecfg = cfg.trainer.dqn_eval
+    env_cfg = OmegaConf.create(OmegaConf.to_container(group_env_config(cfg, group), resolve=True))
+    env_cfg.episode_length_s = float(ecfg.duration_s)
+    actor = load_agent(checkpoint_for(cfg, run, group), actions=env_cfg.actions)
+    rollouts = {}
+    for chain in chains:
+        env = make_env(with_transforms(cfg, run, env_cfg, chain), batch_size=[ecfg.trials], device=cfg.device, seed=ecfg.seed)
+        rollouts[chain] = rollout(env, actor, ecfg.duration_s, ecfg.seed)
+    return rollouts
+
+
 def run_closed_loop(cfg: DictConfig, run: Run) -> None:
     ecfg = cfg.trainer.dqn_eval
     results, traces = {}, {}
     for group in ecfg.groups:
-        env_cfg = OmegaConf.create(OmegaConf.to_container(group_env_config(cfg, group), resolve=True))
-        env_cfg.episode_length_s = float(ecfg.duration_s)
-        actor = load_agent(checkpoint_for(cfg, run, group), actions=env_cfg.actions)
-        rollouts = {}
-        for chain in ("true_phase", "estimated_phase"):
-            env = make_env(with_transforms(cfg, run, env_cfg, chain), batch_size=[ecfg.trials], device=cfg.device, seed=ecfg.seed)
-            rollouts[chain] = rollout(env, actor, ecfg.duration_s, ecfg.seed)
+        rollouts = group_rollouts(cfg, run, group)
         r_true = time_averaged_r(rollouts["true_phase"])
         r_est = time_averaged_r(rollouts["estimated_phase"])
         estimated = rollouts["estimated_phase"]["next"]
@@ -74,7 +82,7 @@ def run_closed_loop(cfg: DictConfig, run: Run) -> None:
             "phase_error_mean": error_summary["mean"], "phase_error_std": error_summary["std"],
             "r_true_trials": r_true.tolist(), "r_est_trials": r_est.tolist(),
         }
-        traces[group] = (rollouts, int(env_cfg.controlled))
+        traces[group] = (rollouts, int(group_env_config(cfg, group).controlled))
         log.info(
             "closed loop %s: <r> true %.4f ± %.4f, estimated %.4f ± %.4f (p = %.3f), phase error %.4f rad",
             group, true_summary["mean"], true_summary["std"], est_summary["mean"], est_summary["std"],
