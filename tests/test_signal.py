@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 from phase_rl.signal.calibration import Calibration, masked_mean_cov, principal_direction, rotation_onto_x
 from phase_rl.signal.circular import circular_error, order_parameter, per_trajectory_error, set_summary, wrap
 from phase_rl.signal import features as features_module
-from phase_rl.signal.features import FeatureConfig, FeatureState, feature_step, features_offline
+from phase_rl.signal.features import FeatureConfig, FeatureState, feature_step, features_offline, running_centre
 from phase_rl.signal.labels import phase_labels
 
 torch.set_num_threads(1)
@@ -422,15 +422,24 @@ class TestFeatures:
             state = FeatureState.initial((), config, torch.float64, calibration_samples=calibration_samples)
             for t in range(at):
                 _, _, state = feature_step(state, offset[t], RATE, config)
-            return float((state.centre2 - offset.mean(0)).norm() / 0.1)
+            return float((running_centre(state, RATE, config) - offset.mean(0)).norm() / 0.1)
 
         assert centre_error(3, 0) > 0.9
-        warm = centre_error(3, 2 * period)  # the buffer weighs as 3 samples: the mean of what was seen
+        # the buffer weighs as 3 samples, and the centre starts at the midrange of what was seen:
+        # right once both turning points have passed, where the running mean is still 0.2 off
+        assert centre_error(3, period) < 0.05
+        assert centre_error(3, 2 * period) < 0.05
+        mean_only = FeatureConfig(handover_s=1e-3)
+        state = FeatureState.initial((), mean_only, torch.float64, calibration_samples=3)
+        for t in range(period):
+            _, _, state = feature_step(state, offset[t], RATE, mean_only)
+        assert float((running_centre(state, RATE, mean_only) - offset.mean(0)).norm() / 0.1) > 0.1
         cold = centre_error(None, 2 * period)  # a buffer worth "infinitely many" samples: slow relaxation
-        assert warm < 0.15 and cold > 0.5
+        assert cold > 0.5
         # a long buffer (or a whole trajectory) keeps the plain exponential weights from the start
+        handover = int(config.handover_s * RATE)
         long, whole = (features_offline(offset, RATE, config, torch.eye(3, dtype=torch.float64), samples)[0]
-                       for samples in (600, None))  # 600 = 2 time constants: beyond it, no warm start
+                       for samples in (handover, None))  # beyond the hand-over, no warm start
         torch.testing.assert_close(long, whole, equal_nan=True)
 
     @pytest.mark.parametrize("scale", ADAPTIVE_SCALES)

@@ -21,8 +21,9 @@ from phase_rl.stream import StreamConfig, channel_layout, main, parse, run_lsl
 NEXUS = Path(__file__).resolve().parent / "data" / "vicon_nexus_trajectories.csv"
 MARKERS = ("SHO1", "HAN1", "HAN2")  # HAN2 has 12 occluded samples
 SAMPLES = 100  # calibration.samples: warm-up 110 of the recording's 600 samples
-ATOL = 1e-5  # stdin phases are written with 6 decimals; float32 sums differ a little between
+ATOL = 2e-5  # stdin phases are written with 6 decimals; float32 sums differ a little between
 # 3 markers in one batch (the stream) and one at a time (estimate): another BLAS kernel order
+# (measured up to 1.0e-5 rad, ~40 float32 ulps of a phase near pi)
 
 
 def stream_cli(*args, stdin=None, timeout=120):

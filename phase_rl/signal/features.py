@@ -53,10 +53,13 @@ class FeatureConfig:
     running_axis: bool = True
     prior_amplitude_m: float = 0.1
     prior_frequency_hz: float = 0.7
+    handover_s: float = 20.0
 
     def __post_init__(self) -> None:
         if self.scale not in SCALES:
             raise ValueError(f"features.scale must be one of {SCALES}, got {self.scale!r}")
+        if not self.handover_s > 0:
+            raise ValueError(f"features.handover_s must be > 0 s, got {self.handover_s!r}")
 
 
 @dataclass
@@ -73,6 +76,8 @@ class FeatureState:
     mean_square: torch.Tensor  # [...] running mean squared distance to the centre
     velocity_square: torch.Tensor  # [...] running mean squared velocity
     evidence: torch.Tensor  # [...] samples the running statistics stand for (buffer + seen since)
+    upper: torch.Tensor  # [..., 3] envelope of the calibrated positions seen, slowly forgotten
+    lower: torch.Tensor  # [..., 3]
 
     @classmethod
     def initial(cls, batch_shape, config: FeatureConfig, dtype=torch.float32, device=None,
@@ -96,6 +101,8 @@ class FeatureState:
             mean_square=torch.full(batch_shape, a2, dtype=dtype, device=device),
             velocity_square=torch.full(batch_shape, a2 * w2, dtype=dtype, device=device),
             evidence=_evidence(calibration_samples, batch_shape, dtype, device),
+            upper=torch.zeros(*batch_shape, 3, dtype=dtype, device=device),
+            lower=torch.zeros(*batch_shape, 3, dtype=dtype, device=device),
         )
 
     def calibrated_by(self, rotation: torch.Tensor, samples) -> None:
@@ -146,6 +153,30 @@ def orient_running_axis(axis: torch.Tensor, frame: torch.Tensor) -> torch.Tensor
     return torch.where(flip.unsqueeze(-1), -axis, axis)
 
 
+def running_centre(state: FeatureState, rate: float, config: FeatureConfig) -> torch.Tensor:
+    """The centre ``[..., 3]`` the adaptive features are taken around.
+
+    The running mean (``centre2``) averages partial cycles at first: after a short buffer it
+    is off by ~0.2 amplitudes for seconds. The midrange of the envelope is right as soon as
+    both turning points have been seen, so the centre starts there and hands over to the
+    running mean linearly as the evidence grows to ``handover_s`` (none after a longer
+    buffer or a whole-trajectory calibration).
+    """
+    handover = (1.0 - state.evidence / (config.handover_s * rate)).clamp(min=0.0).unsqueeze(-1)
+    return state.centre2 + handover * ((state.upper + state.lower) / 2 - state.centre2)
+
+
+ENVELOPE_TIME_S = 30.0  # the envelope contracts towards its midrange with this time constant
+
+
+def _envelope(upper, lower, position, seen, rate):
+    """The envelope ``[..., 3]`` of the seen positions, contracting slowly so that it follows drift."""
+    shrink = (1.0 - math.exp(-1.0 / (ENVELOPE_TIME_S * rate))) * (upper - lower) / 2
+    seen = seen.unsqueeze(-1)
+    return (torch.where(seen, torch.maximum(upper - shrink, position), upper),
+            torch.where(seen, torch.minimum(lower + shrink, position), lower))
+
+
 def feature_step(
     state: FeatureState, position: torch.Tensor, rate: float, config: FeatureConfig
 ) -> tuple[torch.Tensor, torch.Tensor, FeatureState]:
@@ -170,6 +201,8 @@ def feature_step(
         mean_square=state.mean_square,
         velocity_square=state.velocity_square,
         evidence=state.evidence,
+        upper=state.upper,
+        lower=state.lower,
     )
     if config.scale == "none":
         features = torch.cat([position, velocity], -1)
@@ -185,13 +218,14 @@ def feature_step(
         safe = torch.where(seen.unsqueeze(-1), position, state.centre)
         centre = state.centre + seen_w * (safe - state.centre)
         centre2 = state.centre2 + (alpha2 * seen.to(position.dtype)).unsqueeze(-1) * (centre - state.centre2)
-        offset = safe - centre2
+        upper, lower = _envelope(state.upper, state.lower, safe, seen, rate)
+        new_state.centre, new_state.centre2, new_state.evidence = centre, centre2, evidence
+        new_state.upper, new_state.lower = upper, lower
+        offset = safe - running_centre(new_state, rate, config)
         mean_square = state.mean_square + seen_w[..., 0] * ((offset**2).sum(-1) - state.mean_square)
         safe_velocity = velocity.masked_fill(torch.isnan(velocity), 0.0)
         velocity_square = state.velocity_square + valid_w * ((safe_velocity**2).sum(-1) - state.velocity_square)
-        new_state.centre, new_state.centre2 = centre, centre2
         new_state.mean_square, new_state.velocity_square = mean_square, velocity_square
-        new_state.evidence = evidence
         if config.running_axis:
             outer = offset.unsqueeze(-1) * offset.unsqueeze(-2)
             covariance = state.covariance + seen_w.unsqueeze(-1) * (outer - state.covariance)
