@@ -54,6 +54,16 @@ def test_unknown_stage_is_refused_before_work(tmp_path):
     assert "unknown stage 'typo'" in result.stderr and "Traceback" not in result.stderr
 
 
+@pytest.mark.parametrize("override, key", [("model.features.scale=bogus", "model.features.scale"),
+                                           ("model.features.handover_s=0", "model.features.handover_s")])
+def test_bad_model_value_is_refused_before_anything_is_written(tmp_path, override, key):
+    result = run("phase_rl.train", "+experiment=ci_smoke", override, f"hydra.run.dir={tmp_path}")
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"error: {key}:"), result.stderr
+    assert not (tmp_path / "config.yaml").exists() and not (tmp_path / "results.json").exists()
+
+
 def test_ci_smoke_runs_end_to_end(tmp_path):
     result = run("phase_rl.train", "+experiment=ci_smoke", f"hydra.run.dir={tmp_path}", "progress=false", timeout=600)
     assert result.returncode == 0, result.stderr[-2000:]

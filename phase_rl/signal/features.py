@@ -27,6 +27,11 @@ Two scalings (``FeatureConfig.scale``):
   instead of relaxing from the 3-sample centre over seconds, while after a buffer of two
   time constants or more, or a whole-trajectory calibration, the weights are the
   exponential average's from the start.
+
+  The running mean still averages partial cycles for a while after a short buffer, so the
+  centre the features are taken around (:func:`running_centre`) starts at the midrange of the
+  envelope of the positions seen, right once both turning points have passed, and hands
+  over to the running mean linearly as the evidence grows to ``handover_s`` seconds.
 """
 
 from __future__ import annotations
@@ -36,6 +41,7 @@ from dataclasses import dataclass, fields
 
 import torch
 
+from phase_rl.errors import PhaseRLError
 from phase_rl.signal.calibration import rotation_onto_x
 
 FEATURE_DIM = 6
@@ -53,13 +59,13 @@ class FeatureConfig:
     running_axis: bool = True
     prior_amplitude_m: float = 0.1
     prior_frequency_hz: float = 0.7
-    handover_s: float = 20.0
+    handover_s: float = 20.0  # after a buffer shorter than this, start from the envelope's midrange
 
     def __post_init__(self) -> None:
         if self.scale not in SCALES:
-            raise ValueError(f"features.scale must be one of {SCALES}, got {self.scale!r}")
+            raise PhaseRLError(f"model.features.scale: must be one of {SCALES}, got {self.scale!r}")
         if not self.handover_s > 0:
-            raise ValueError(f"features.handover_s must be > 0 s, got {self.handover_s!r}")
+            raise PhaseRLError(f"model.features.handover_s: must be > 0 s, got {self.handover_s!r}")
 
 
 @dataclass
