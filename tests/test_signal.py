@@ -442,6 +442,24 @@ class TestFeatures:
                        for samples in (handover, None))  # beyond the hand-over, no warm start
         torch.testing.assert_close(long, whole, equal_nan=True)
 
+    def test_a_one_sample_spike_does_not_stretch_the_envelope(self):
+        config = FeatureConfig()
+        clean = calibrated_sine(600) - calibrated_sine(600)[:3].mean(0)
+        spiked = clean.clone()
+        spiked[150, 0] += 0.5  # a ghost marker 5 amplitudes away for one frame
+
+        def final_state(offset):
+            state = FeatureState.initial((), config, torch.float64, calibration_samples=3)
+            for t in range(len(offset)):
+                _, _, state = feature_step(state, offset[t], RATE, config)
+            return state
+
+        with_spike, without = final_state(spiked), final_state(clean)
+        torch.testing.assert_close(with_spike.upper, without.upper)
+        torch.testing.assert_close(with_spike.lower, without.lower)
+        centre_shift = running_centre(with_spike, RATE, config) - running_centre(without, RATE, config)
+        assert float(centre_shift.norm()) < 0.03 * 0.1  # what is left is the running mean's 1/evidence share
+
     @pytest.mark.parametrize("scale", ADAPTIVE_SCALES)
     def test_adaptive_scale_is_amplitude_invariant_after_transient(self, scale):
         config = FeatureConfig(scale=scale)

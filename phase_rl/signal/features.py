@@ -173,14 +173,15 @@ def running_centre(state: FeatureState, rate: float, config: FeatureConfig) -> t
 
 
 ENVELOPE_TIME_S = 30.0  # the envelope contracts towards its midrange with this time constant
+PLAUSIBLE_SPEED = 5.0  # steps faster than this many velocity amplitudes do not move the envelope
 
 
-def _envelope(upper, lower, position, seen, rate):
-    """The envelope ``[..., 3]`` of the seen positions, contracting slowly so that it follows drift."""
+def _envelope(upper, lower, position, taken, rate):
+    """The envelope ``[..., 3]`` of the ``taken`` positions, contracting slowly so that it follows drift."""
     shrink = (1.0 - math.exp(-1.0 / (ENVELOPE_TIME_S * rate))) * (upper - lower) / 2
-    seen = seen.unsqueeze(-1)
-    return (torch.where(seen, torch.maximum(upper - shrink, position), upper),
-            torch.where(seen, torch.minimum(lower + shrink, position), lower))
+    taken = taken.unsqueeze(-1)
+    return (torch.where(taken, torch.maximum(upper - shrink, position), upper),
+            torch.where(taken, torch.minimum(lower + shrink, position), lower))
 
 
 def feature_step(
@@ -222,14 +223,17 @@ def feature_step(
         seen_w = (alpha * seen.to(position.dtype)).unsqueeze(-1)
         valid_w = alpha * valid.to(position.dtype)
         safe = torch.where(seen.unsqueeze(-1), position, state.centre)
+        safe_velocity = velocity.masked_fill(torch.isnan(velocity), 0.0)
         centre = state.centre + seen_w * (safe - state.centre)
         centre2 = state.centre2 + (alpha2 * seen.to(position.dtype)).unsqueeze(-1) * (centre - state.centre2)
-        upper, lower = _envelope(state.upper, state.lower, safe, seen, rate)
+        # a sample that jumps faster than the movement can (a marker swap, a ghost) would stretch
+        # the envelope for seconds: only plausible steps reach it
+        plausible = valid & ((safe_velocity**2).sum(-1) <= PLAUSIBLE_SPEED**2 * 2 * state.velocity_square)
+        upper, lower = _envelope(state.upper, state.lower, safe, plausible, rate)
         new_state.centre, new_state.centre2, new_state.evidence = centre, centre2, evidence
         new_state.upper, new_state.lower = upper, lower
         offset = safe - running_centre(new_state, rate, config)
         mean_square = state.mean_square + seen_w[..., 0] * ((offset**2).sum(-1) - state.mean_square)
-        safe_velocity = velocity.masked_fill(torch.isnan(velocity), 0.0)
         velocity_square = state.velocity_square + valid_w * ((safe_velocity**2).sum(-1) - state.velocity_square)
         new_state.mean_square, new_state.velocity_square = mean_square, velocity_square
         if config.running_axis:
