@@ -1,10 +1,10 @@
 """How fast the adaptive features' centre converges after a short calibration buffer.
 
-    python scripts/centre_error.py [--samples 3] [--handover 0.001 6 20 30]
+    python scripts/centre_error.py [--samples 3] [--handover none 6 20 30]
 
 Pure sinusoids (0.1 m, 2 mm noise) at 0.3 / 0.5 / 0.8 Hz from 12 start phases; the centre
 (:func:`phase_rl.signal.features.running_centre`) after a buffer of ``--samples``, for each
-hand-over time (0.001 s: the running mean alone). Prints its error in amplitudes, averaged
+hand-over time (none: the running mean alone). Prints its error in amplitudes, averaged
 over the start phases: over the first 5 s, over 5-25 s, and at 1, 2, 3, 5 and 10 s.
 """
 
@@ -21,7 +21,7 @@ RATE = 100.0
 AMPLITUDE = 0.1
 
 
-def centre_errors(hz: float, samples: int, handover_s: float, seconds: float = 25.0) -> torch.Tensor:
+def centre_errors(hz: float, samples: int, handover_s: float | None, seconds: float = 25.0) -> torch.Tensor:
     """Centre error ``[T]`` in amplitudes, mean over 12 start phases (one batch)."""
     config = FeatureConfig(handover_s=handover_s)
     generator = torch.Generator().manual_seed(0)
@@ -44,7 +44,8 @@ def centre_errors(hz: float, samples: int, handover_s: float, seconds: float = 2
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--samples", type=int, default=3)
-    parser.add_argument("--handover", type=float, nargs="+", default=[0.001, 6.0, 20.0, 30.0])
+    parser.add_argument("--handover", type=lambda v: None if v == "none" else float(v), nargs="+",
+                        default=[None, 6.0, 20.0, 30.0])
     args = parser.parse_args()
     at = (1, 2, 3, 5, 10)
     print(f"buffer of {args.samples} samples; centre error in amplitudes (first 5 s, 5-25 s, at {at} s)")
@@ -52,7 +53,8 @@ def main() -> None:
         for handover_s in args.handover:
             e = centre_errors(hz, args.samples, handover_s)
             points = " ".join(f"{float(e[int(s * RATE) - 1]):.3f}" for s in at)
-            print(f"{hz} Hz, hand-over {handover_s:g} s: {float(e[:500].mean()):.3f}, {float(e[500:].mean()):.3f}; {points}")
+            label = "none" if handover_s is None else f"{handover_s:g} s"
+            print(f"{hz} Hz, hand-over {label}: {float(e[:500].mean()):.3f}, {float(e[500:].mean()):.3f}; {points}")
 
 
 if __name__ == "__main__":

@@ -97,6 +97,23 @@ def test_checkpoint_round_trip_and_errors(tmp_path, make_oscillation):
         TrainedEstimator.load(tmp_path / "shape.pt")
 
 
+def test_checkpoint_from_before_the_hand_over_keeps_its_features(tmp_path, make_oscillation):
+    """A checkpoint saved before ``handover_s`` existed was trained on the running mean alone."""
+    estimator = untrained()
+    path = tmp_path / "estimator.pt"
+    estimator.save(path)
+    payload = torch.load(path, weights_only=False)
+    features = {k: v for k, v in payload["config"]["features"].items() if k != "handover_s"}
+    torch.save({**payload, "config": {**payload["config"], "features": features}}, tmp_path / "old.pt")
+    old = TrainedEstimator.load(tmp_path / "old.pt")
+    assert old.config.features.handover_s is None and TrainedEstimator.load(path).config.features.handover_s == 20.0
+    positions = torch.from_numpy(make_oscillation(seconds=6)[None])
+    without = untrained()
+    without.config.features.handover_s = None
+    torch.testing.assert_close(estimate_offline(old, positions, 3)[0], estimate_offline(without, positions, 3)[0], equal_nan=True)
+    assert not torch.allclose(estimate_offline(old, positions, 3)[0], estimate_offline(estimator, positions, 3)[0], equal_nan=True)
+
+
 def test_window_network_as_a_tensordict_module():
     """TorchRL code calls the estimator through keys: features_window -> phase_sincos."""
     from tensordict import TensorDict

@@ -429,7 +429,7 @@ class TestFeatures:
         # right once both turning points have passed, where the running mean is still 0.2 off
         assert centre_error(3, period) < 0.05
         assert centre_error(3, 2 * period) < 0.05
-        mean_only = FeatureConfig(handover_s=1e-3)
+        mean_only = FeatureConfig(handover_s=None)
         state = FeatureState.initial((), mean_only, torch.float64, calibration_samples=3)
         for t in range(period):
             _, _, state = feature_step(state, offset[t], RATE, mean_only)

@@ -115,7 +115,8 @@ class TrainedEstimator(nn.Module):
         payload = load_saved(path, "estimator checkpoint", "kind", CHECKPOINT_KIND, CHECKPOINT_VERSION,
                              map_location=device, weights_only=False)
         raw = dict(payload["config"])
-        raw["features"] = FeatureConfig(**raw["features"])
+        # checkpoints saved before the centre's hand-over was added were trained without it
+        raw["features"] = FeatureConfig(**{"handover_s": None, **raw["features"]})
         config = EstimatorConfig(**raw)
         estimator = cls(config, Normaliser.from_state_dict(payload["normaliser"]), payload["rate"])
         try:

@@ -59,13 +59,15 @@ class FeatureConfig:
     running_axis: bool = True
     prior_amplitude_m: float = 0.1
     prior_frequency_hz: float = 0.7
-    handover_s: float = 20.0  # after a buffer shorter than this, start from the envelope's midrange
+    # after a buffer shorter than this, the centre starts from the envelope's midrange; None: the
+    # running mean from the start (checkpoints saved before the hand-over existed)
+    handover_s: float | None = 20.0
 
     def __post_init__(self) -> None:
         if self.scale not in SCALES:
             raise PhaseRLError(f"model.features.scale: must be one of {SCALES}, got {self.scale!r}")
-        if not self.handover_s > 0:
-            raise PhaseRLError(f"model.features.handover_s: must be > 0 s, got {self.handover_s!r}")
+        if self.handover_s is not None and not self.handover_s > 0:
+            raise PhaseRLError(f"model.features.handover_s: must be > 0 s or null, got {self.handover_s!r}")
 
 
 @dataclass
@@ -168,6 +170,8 @@ def running_centre(state: FeatureState, rate: float, config: FeatureConfig) -> t
     running mean linearly as the evidence grows to ``handover_s`` (none after a longer
     buffer or a whole-trajectory calibration).
     """
+    if config.handover_s is None:
+        return state.centre2
     handover = (1.0 - state.evidence / (config.handover_s * rate)).clamp(min=0.0).unsqueeze(-1)
     return state.centre2 + handover * ((state.upper + state.lower) / 2 - state.centre2)
 
