@@ -312,3 +312,21 @@ def test_closed_loop_chains_keep_the_runs_transforms_overrides():
     assert (estimated.calibration_samples, estimated.backend) == (20, "compile")
     true = with_transforms(cfg, run, cfg.env, "true_phase").transforms
     assert (true.name, true.phase_key, true.estimated) == ("true_phase", "phase", False)
+
+
+@pytest.mark.parametrize("hold", [True, False])
+def test_estimated_chains_hold_the_agent_until_observed_unless_told_not_to(hold):
+    from types import SimpleNamespace
+
+    from phase_rl.envs.kuramoto import observation_transforms
+    from phase_rl.trainers.closed_loop import with_transforms
+    from phase_rl.transforms.hold import HoldUntilObserved
+
+    cfg = composed("+experiment=closed_loop", f"transforms.hold_until_observed={str(hold).lower()}")
+    run = SimpleNamespace(artifacts={})
+    for chain, expected in (("estimated_phase", hold), ("true_phase", False)):
+        transforms = observation_transforms(with_transforms(cfg, run, cfg.env, chain))
+        holds = [t for t in transforms if isinstance(t, HoldUntilObserved)]
+        assert len(holds) == int(expected)
+        if holds:  # the action of the smallest frequency change, 0.0 rad/s
+            assert cfg.env.actions[holds[0].hold] == 0.0 and holds[0].valid_key == "phase_est_valid"

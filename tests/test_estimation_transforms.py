@@ -9,6 +9,7 @@ from phase_rl.estimator import estimate_offline
 from phase_rl.signal.circular import circular_error
 from phase_rl.signal.motion import motion_from_phase, reference_parameters
 from phase_rl.transforms.estimation import CalibrationBuffer, MotionSynthesis, PhaseEstimator
+from phase_rl.transforms.hold import HoldUntilObserved
 from phase_rl.transforms.sync_observation import SyncObservation
 from test_estimator import untrained
 
@@ -35,6 +36,33 @@ def sequence(td, key):
 def test_specs_of_the_full_chain():
     for batch in (1, 4):
         check_env_specs(chain_env(batch, untrained()))
+        with_hold = chain_env(batch, untrained())
+        with_hold.append_transform(HoldUntilObserved(hold=5))
+        check_env_specs(with_hold)
+
+
+def test_the_agent_holds_its_frequency_until_every_oscillator_is_estimated():
+    """Decisions come every 10 samples; the first estimates after l + w = 13 samples."""
+    always_faster = lambda td: td.set("action", torch.full(td.batch_size, 10))  # Δω = +0.5 rad/s
+    trajectories = {}
+    for hold in (False, True):
+        env = chain_env(2, untrained())
+        if hold:
+            env.append_transform(HoldUntilObserved(hold=5))  # Δω = 0
+        trajectories[hold] = env.rollout(45, always_faster)
+    for hold, td in trajectories.items():
+        agent = td["next", "omega"][..., -1]  # [B, T]
+        start = td["omega"][:, 0, -1]
+        assert (td["action"] == 10).all()  # the rollout keeps the policy's choice
+        if hold:
+            valid = td["phase_est_valid"].all(-1)
+            assert not valid[:, 10].any() and valid[:, 20].all()
+            torch.testing.assert_close(agent[:, :20], start.unsqueeze(-1).expand(-1, 20))  # decisions 0, 10: held
+            torch.testing.assert_close(agent[:, 20], start + 0.5)  # decision 20: the first on estimates
+            torch.testing.assert_close(agent[:, 39], start + 1.0)  # decisions 20, 30
+        else:
+            torch.testing.assert_close(agent[:, 0], start + 0.5)  # acts on the placeholder
+            torch.testing.assert_close(agent[:, 39], start + 2.0)  # decisions 0, 10, 20, 30
 
 
 @pytest.mark.parametrize("backend", ["torch", "compile", "onnxruntime"])
@@ -84,7 +112,8 @@ def test_motion_synthesis_follows_the_reference_shape():
     assert circular_error(recovered, phase).max() < 1e-5
 
 
-def test_compiled_decision_decides_as_the_chain_and_the_actor():
+@pytest.mark.parametrize("hold", [False, True])
+def test_compiled_decision_decides_as_the_chain_and_the_actor(hold):
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     from phase_rl.modules.qnet import load_agent, shipped_checkpoint
@@ -92,7 +121,11 @@ def test_compiled_decision_decides_as_the_chain_and_the_actor():
 
     actor = load_agent(shipped_checkpoint("group1"))
     chained, fused = chain_env(2, untrained(), backend="compile"), chain_env(2, untrained(), backend="compile")
+    if hold:
+        for env in (chained, fused):
+            env.append_transform(HoldUntilObserved(hold=5))
     decision = CompiledDecision(fused, actor)
+    held = 0
     base_keys = list(fused.base_env.observation_spec.keys())
     compared = 0
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -100,17 +133,19 @@ def test_compiled_decision_decides_as_the_chain_and_the_actor():
         action = actor(sample.clone())["action"]  # the reset's output is transformed already
         for step in range(120):
             decided = actor(td)
+            applied = chained.transform[-1].inv(decided)["action"] if hold else decided["action"]  # what the env does
+            held += int((applied != decided["action"]).sum())
             if step > 0:
                 torch.testing.assert_close(decision.observation, decided["observation"], atol=1e-5, rtol=0)
                 top2 = decided["action_value"].topk(2, -1).values
                 clear = (top2[:, 0] - top2[:, 1]) > 1e-4  # a near-tie may go either way at float precision
-                assert torch.equal(action[clear], decided["action"][clear])
+                assert torch.equal(action[clear], applied[clear])
                 compared += int(clear.sum())
             td = chained.step(decided)["next"]
-            sample = fused.base_env.step(sample.select(*base_keys).set("action", decided["action"]))["next"]
+            sample = fused.base_env.step(sample.select(*base_keys).set("action", applied))["next"]
             action = decision(sample)
     assert decision._compiled, "the buffers filled, so the fused graph ran"
-    assert compared > 200
+    assert compared > 200 and (held > 0) == hold
     phases = [t.step.view(t.state).phase for t in (chained.transform[2], fused.transform[2])]
     torch.testing.assert_close(phases[1], phases[0], atol=1e-5, rtol=0)
 

@@ -322,7 +322,8 @@ def observation_transforms(cfg: DictConfig) -> list:
     THE place where the phase-estimation chain goes: when ``cfg.transforms.estimated`` is
     true, MotionSynthesis -> CalibrationBuffer -> PhaseEstimator are inserted here, before
     SyncObservation, and SyncObservation reads ``cfg.transforms.phase_key``
-    (``phase_est``) instead of the true ``phase``.
+    (``phase_est``) instead of the true ``phase``; ``HoldUntilObserved`` then holds the
+    agent's frequency until every oscillator has an estimate (``transforms.hold_until_observed``).
     """
     from phase_rl.transforms.sync_observation import SyncObservation
 
@@ -332,6 +333,11 @@ def observation_transforms(cfg: DictConfig) -> list:
 
         transforms += estimation_transforms(cfg)
     transforms.append(SyncObservation(phase_key=cfg.transforms.phase_key, controlled=int(cfg.env.controlled)))
+    if cfg.transforms.estimated and cfg.transforms.hold_until_observed:
+        from phase_rl.transforms.hold import HoldUntilObserved
+
+        smallest_change = min(range(len(cfg.env.actions)), key=lambda i: abs(float(cfg.env.actions[i])))
+        transforms.append(HoldUntilObserved(smallest_change, valid_key=f"{cfg.transforms.phase_key}_valid"))
     return transforms
 
 

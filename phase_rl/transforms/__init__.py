@@ -1,5 +1,6 @@
 """Transforms between the Kuramoto env and the agent."""
 
+from phase_rl.transforms.hold import HoldUntilObserved
 from phase_rl.transforms.sync_observation import SyncObservation
 
-__all__ = ["SyncObservation"]
+__all__ = ["HoldUntilObserved", "SyncObservation"]

@@ -23,3 +23,6 @@ class TransformsConfig:
     calibration_samples: int = 3
     checkpoint: str | None = None  # estimator checkpoint; None: the shipped one
     backend: str = "torch"  # how PhaseEstimator runs the step: torch, compile or onnxruntime (docs/export.md)
+    # estimated chains: the agent's frequency is held until every oscillator has an estimate
+    # (phase_rl/transforms/hold.py); false: it acts on the placeholder 0 of the warm-up
+    hold_until_observed: bool = True

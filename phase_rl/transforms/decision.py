@@ -1,6 +1,7 @@
 """One closed-loop decision as one compiled graph: the estimated-phase chain and the DQN policy.
 
-    phase, omega [B, M] -> synthesis -> calibration -> estimator -> sync observation -> Q-net -> action [B]
+    phase, omega [B, M] -> synthesis -> calibration -> estimator -> sync observation -> Q-net
+                        -> action [B] (held until observed, when the chain holds)
 
 :class:`CompiledDecision` runs what ``actor(env.transform(sample))`` runs on an env made with
 ``transforms=estimated_phase``: the same functions (``ellipse_from_phase``,
@@ -25,16 +26,17 @@ from phase_rl.modules.estimator import TrainedEstimator
 from phase_rl.signal.calibration import Calibration
 from phase_rl.signal.motion import ellipse_from_phase
 from phase_rl.transforms.estimation import CalibrationBuffer, MotionSynthesis, PhaseEstimator
+from phase_rl.transforms.hold import HoldUntilObserved
 from phase_rl.transforms.sync_observation import SyncObservation, sync_observation
 
 
 class DecisionGraph(torch.nn.Module):
     """``(phase, omega [B, M], noise [B, M, 3], centre [B, M, 3], rotation [B, M, 3, 3], state
     [B M, S]) -> (action [B], observation [B, 3], state)``, every buffer full; ``noise`` is the
-    synthesis's standard-normal draw."""
+    synthesis's standard-normal draw; ``hold``: the action of an env not yet observed (None: none)."""
 
     def __init__(self, synthesis: MotionSynthesis, estimator: TrainedEstimator, layout: StateLayout,
-                 qnet: torch.nn.Module, controlled: int):
+                 qnet: torch.nn.Module, controlled: int, hold: int | None = None):
         super().__init__()
         self.register_buffer("alpha", synthesis.alpha.clone())
         self.register_buffer("beta", synthesis.beta.clone())
@@ -43,14 +45,20 @@ class DecisionGraph(torch.nn.Module):
         self.layout = layout
         self.qnet = qnet
         self.controlled = controlled
+        self.hold = hold
 
     def forward(self, phase, omega, noise, centre, rotation, state):
         position = ellipse_from_phase(phase.float(), self.alpha, self.beta) + self.noise_m * noise  # MotionSynthesis
         calibrated = Calibration(centre, rotation, None).apply(position.double()).float()  # CalibrationBuffer
         phase_est, _, state = estimator_step(self.estimator, self.layout.unpack(state), calibrated.reshape(-1, 3))
-        phase_est = torch.nan_to_num(phase_est.reshape(phase.shape), nan=0.0)  # PhaseEstimator
+        phase_est = phase_est.reshape(phase.shape)
+        observed = torch.isfinite(phase_est).all(-1)
+        phase_est = torch.nan_to_num(phase_est, nan=0.0)  # PhaseEstimator
         observation = sync_observation(phase_est, omega, self.controlled)  # SyncObservation
-        return self.qnet(observation).argmax(-1), observation, self.layout.pack(state)  # QValueActor, categorical
+        action = self.qnet(observation).argmax(-1)  # QValueActor, categorical
+        if self.hold is not None:  # HoldUntilObserved
+            action = torch.where(observed, action, torch.full_like(action, self.hold))
+        return action, observation, self.layout.pack(state)
 
 
 class CompiledDecision:
@@ -65,16 +73,19 @@ class CompiledDecision:
     def __init__(self, env: TransformedEnv, actor: QValueActor):
         transforms = list(env.transform) if isinstance(env.transform, Compose) else [env.transform]
         kinds = [type(t) for t in transforms]
-        if kinds != [MotionSynthesis, CalibrationBuffer, PhaseEstimator, SyncObservation]:
+        chain = [MotionSynthesis, CalibrationBuffer, PhaseEstimator, SyncObservation]
+        if kinds not in (chain, chain + [HoldUntilObserved]):
             raise PhaseRLError(f"CompiledDecision: needs the estimated_phase chain, the env has {[k.__name__ for k in kinds]}")
-        self.synthesis, self.buffer, self.estimation, self.sync = transforms
+        self.synthesis, self.buffer, self.estimation, self.sync = transforms[:4]
+        self.hold = transforms[4] if len(transforms) == 5 else None
         if not isinstance(self.estimation.step, CompiledStep):
             raise PhaseRLError("CompiledDecision: needs transforms.backend=compile (the estimator's packed state)")
         if self.sync.phase_key != self.estimation.out_keys[0] or actor.in_keys != [self.sync.out_key]:
             raise PhaseRLError("CompiledDecision: the actor must read the sync observation of phase_est")
         self.env, self.actor = env, actor
         self.graph = DecisionGraph(self.synthesis, self.estimation.estimator, self.estimation.step.layout,
-                                   actor[0].module, self.sync.controlled).eval()
+                                   actor[0].module, self.sync.controlled,
+                                   None if self.hold is None else self.hold.hold).eval()
         self._compiled: dict[tuple, object] = {}
         self.observation: torch.Tensor | None = None  # the agent's last observation [B, 3], for logging
 
@@ -83,7 +94,7 @@ class CompiledDecision:
         if self.estimation.state is None or not self.buffer.all_full or self.buffer.rotation is not self.estimation.frame:
             decided = self.actor(self.env.transform(sample.copy()))  # still calibrating: the chain itself
             self.observation = decided.get(self.sync.out_key)
-            return decided.get("action")
+            return decided.get("action") if self.hold is None else self.hold.inv(decided).get("action")
         phase, omega = sample.get(self.synthesis.in_keys[0]), sample.get(self.sync.omega_key)
         shape = (*phase.shape, 3)
         if self.synthesis.noise_m > 0:  # the draw MotionSynthesis makes, from its generator
