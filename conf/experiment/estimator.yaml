@@ -10,7 +10,7 @@ defaults:
   - override /data: synthetic_large
 trainer:
   supervised:
-    epochs: 6
+    epochs: 10  # 6 until the fifth session: validation 0.0768 -> 0.0651, test 0.0739 -> 0.0706 with 10
     # 32 sequences of 8 s (800 samples) per step: the LSTM learns from more than a cycle of
     # context, as it runs online (docs/decisions.md); as many samples per step as 256 x 1 s
     batch_size: 32

@@ -332,12 +332,13 @@ def observation_transforms(cfg: DictConfig) -> list:
         from phase_rl.transforms.estimation import estimation_transforms
 
         transforms += estimation_transforms(cfg)
+    estimator = transforms[-1] if transforms else None  # PhaseEstimator: (phase_est, phase_est_valid)
     transforms.append(SyncObservation(phase_key=cfg.transforms.phase_key, controlled=int(cfg.env.controlled)))
-    if cfg.transforms.estimated and cfg.transforms.hold_until_observed:
+    if estimator is not None and cfg.transforms.hold_until_observed:
         from phase_rl.transforms.hold import HoldUntilObserved
 
         smallest_change = min(range(len(cfg.env.actions)), key=lambda i: abs(float(cfg.env.actions[i])))
-        transforms.append(HoldUntilObserved(smallest_change, valid_key=f"{cfg.transforms.phase_key}_valid"))
+        transforms.append(HoldUntilObserved(smallest_change, valid_key=estimator.out_keys[1]))
     return transforms
 
 

@@ -14,6 +14,8 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs.transforms import Transform
 
+from phase_rl.errors import PhaseRLError
+
 
 class HoldUntilObserved(Transform):
     """Replaces ``action`` [B] by ``hold`` in the envs whose ``valid_key`` [B, M] is not all True.
@@ -28,6 +30,9 @@ class HoldUntilObserved(Transform):
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         action_key = self.in_keys_inv[0]
-        observed = tensordict.get(self.valid_key).all(-1)
+        valid = tensordict.get(self.valid_key, None)
+        if valid is None:
+            raise PhaseRLError(f"HoldUntilObserved: no {self.valid_key!r} in the step's input (a PhaseEstimator writes it)")
+        observed = valid.all(-1)
         action = tensordict.get(action_key)
         return tensordict.set(action_key, torch.where(observed, action, torch.full_like(action, self.hold)))
