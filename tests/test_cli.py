@@ -71,6 +71,9 @@ def test_ci_smoke_runs_end_to_end(tmp_path):
     results = json.loads((tmp_path / "results.json").read_text())
     assert np.isfinite(results["val_error_mean"]) and np.isfinite(results["test_error_mean"])
     assert set(results["buffer_errors"]) == {"20", "200"}
+    for entry in results["buffer_details"].values():  # trajectories turned by pi, counted apart
+        assert 0 <= entry["off_by_pi"] <= entry["lstm"]["n"] and np.isfinite(entry["lstm_others"])
+        assert entry["off_by_pi"] > 0 or abs(entry["lstm_others"] - entry["lstm"]["mean"]) < 1e-9
     assert (tmp_path / "config.yaml").is_file() and (tmp_path / "checkpoints" / "estimator.pt").is_file()
     assert (tmp_path / "figures" / "phase_estimate.png").is_file()
     for stage in results["stages"]:

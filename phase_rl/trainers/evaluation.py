@@ -10,6 +10,7 @@ buffer length is scored on the same samples (``EvaluationConfig.score_from_s`` t
 from __future__ import annotations
 
 import logging
+import math
 from pathlib import Path
 
 import torch
@@ -71,14 +72,20 @@ def evaluate_estimator(cfg: DictConfig, run: Run) -> None:
     mask = batch.scoring_mask(eval_cfg.score_from_s, eval_cfg.score_edge_s)
     for samples in eval_cfg.buffer_samples:
         phases, _ = estimate_offline(estimator, batch.positions, samples)
-        summary, _ = score(phases, batch, mask)
+        summary, per_trajectory = score(phases, batch, mask)
+        # a buffer that fits the axis with the other sign than the labels' convention (a tie of
+        # two lab components) puts a whole trajectory at pi: counted apart from the error
+        reversed_axis = per_trajectory > math.pi / 2
         calibrated, _ = calibrate(batch.positions, samples)
         portrait, _ = score(estimate_baseline("phase_portrait", calibrated, rate), batch, mask)
         results["buffer_errors"][str(samples)] = summary["mean"]
         results.setdefault("buffer_details", {})[str(samples)] = {
-            "seconds": samples / rate, "lstm": summary, "phase_portrait": portrait
+            "seconds": samples / rate, "lstm": summary, "phase_portrait": portrait,
+            "off_by_pi": int(reversed_axis.sum()), "lstm_others": float(per_trajectory[~reversed_axis].mean()),
         }
-        log.info("buffer l=%d (%.2f s): LSTM %.4f, phase portrait %.4f", samples, samples / rate, summary["mean"], portrait["mean"])
+        log.info("buffer l=%d (%.2f s): LSTM %.4f (%d trajectories off by pi, %.4f on the others), phase portrait %.4f",
+                 samples, samples / rate, summary["mean"], int(reversed_axis.sum()),
+                 float(per_trajectory[~reversed_axis].mean()), portrait["mean"])
     results["buffer_set"] = sweep_set
     run.record(results)
     table = results_table(results)
@@ -96,11 +103,12 @@ def results_table(results: dict) -> str:
         cells = [f"{entry['lstm']['mean']:.4f} ± {entry['lstm']['std']:.4f}"]
         cells += [f"{entry[b]['mean']:.4f} ± {entry[b]['std']:.4f}" for b in results["baselines"]]
         lines.append(f"| {name} | {PAPER[name]:.3f} | " + " | ".join(cells) + f" | {best} |")
-    lines += ["", "| buffer l (samples) | seconds | phase_rl LSTM | phase portrait |", "| --- | --- | --- | --- |"]
+    lines += ["", "| buffer l (samples) | seconds | phase_rl LSTM | trajectories off by π | LSTM on the others | phase portrait |",
+              "| --- | --- | --- | --- | --- | --- |"]
     for samples, entry in results.get("buffer_details", {}).items():
         lines.append(
             f"| {samples} | {entry['seconds']:.2f} | {entry['lstm']['mean']:.4f} ± {entry['lstm']['std']:.4f} "
-            f"| {entry['phase_portrait']['mean']:.4f} |"
+            f"| {entry['off_by_pi']} | {entry['lstm_others']:.4f} | {entry['phase_portrait']['mean']:.4f} |"
         )
     return "\n".join(lines) + "\n"
 
