@@ -25,6 +25,7 @@ from torchrl.envs import Transform
 
 import phase_rl.config  # noqa: F401 (registers the config schema)
 from phase_rl.envs import make_env
+from phase_rl.envs.kuramoto import zero_action_index
 from phase_rl.modules.qnet import load_agent
 from phase_rl.train import CONF_DIR
 from phase_rl.trainers.closed_loop import with_transforms
@@ -98,7 +99,7 @@ def main(overrides: list[str]) -> None:
         env_cfg = OmegaConf.create(OmegaConf.to_container(group_env_config(cfg, group), resolve=True))
         env_cfg.episode_length_s = float(ecfg.duration_s)
         actor = load_agent(checkpoint_for(cfg, run, group), actions=env_cfg.actions)
-        hold = min(range(len(env_cfg.actions)), key=lambda i: abs(float(env_cfg.actions[i])))
+        hold = zero_action_index(env_cfg.actions)
         for name, chain, seen, held in cases:
             chain_cfg = with_transforms(cfg, run, env_cfg, chain)
             if seen is not None:

@@ -330,3 +330,14 @@ def test_estimated_chains_hold_the_agent_until_observed_unless_told_not_to(hold)
         assert len(holds) == int(expected)
         if holds:  # the action of the smallest frequency change, 0.0 rad/s
             assert cfg.env.actions[holds[0].hold] == 0.0 and holds[0].valid_key == "phase_est_valid"
+
+
+def test_holding_needs_a_zero_action():
+    from types import SimpleNamespace
+
+    from phase_rl.envs.kuramoto import observation_transforms
+    from phase_rl.trainers.closed_loop import with_transforms
+
+    cfg = composed("+experiment=closed_loop", "env.actions=[-0.5,0.5]")
+    with pytest.raises(PhaseRLError, match=r"env\.actions: holding the frequency needs a Δω = 0 action"):
+        observation_transforms(with_transforms(cfg, SimpleNamespace(artifacts={}), cfg.env, "estimated_phase"))

@@ -316,6 +316,15 @@ def resolve_device(device: Any, key: str = "device") -> torch.device:
     return dev
 
 
+def zero_action_index(actions: Sequence[float]) -> int:
+    """The index of the action Δω = 0 (hold the frequency), which the baselines and the hold need."""
+    actions = [float(a) for a in actions]
+    index = min(range(len(actions)), key=lambda i: abs(actions[i]))
+    if abs(actions[index]) > 1e-9:
+        raise PhaseRLError(f"env.actions: holding the frequency needs a Δω = 0 action, got {actions}")
+    return index
+
+
 def observation_transforms(cfg: DictConfig) -> list:
     """The transforms between the env and the agent, in order.
 
@@ -337,8 +346,7 @@ def observation_transforms(cfg: DictConfig) -> list:
     if estimator is not None and cfg.transforms.hold_until_observed:
         from phase_rl.transforms.hold import HoldUntilObserved
 
-        smallest_change = min(range(len(cfg.env.actions)), key=lambda i: abs(float(cfg.env.actions[i])))
-        transforms.append(HoldUntilObserved(smallest_change, valid_key=estimator.out_keys[1]))
+        transforms.append(HoldUntilObserved(zero_action_index(cfg.env.actions), valid_key=estimator.out_keys[1]))
     return transforms
 
 

@@ -15,7 +15,7 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from phase_rl.envs.kuramoto import build_adjacency
+from phase_rl.envs.kuramoto import build_adjacency, zero_action_index
 from phase_rl.errors import PhaseRLError
 from phase_rl.signal.circular import wrap
 from phase_rl.transforms.sync_observation import sync_state
@@ -36,14 +36,6 @@ class ConstantAction(TensorDictModuleBase):
         action = torch.full(tensordict.batch_size, self.index, dtype=torch.int64, device=tensordict.device)
         tensordict.set("action", action)
         return tensordict
-
-
-def zero_action_index(actions: Sequence[float]) -> int:
-    actions = [float(a) for a in actions]
-    index = min(range(len(actions)), key=lambda i: abs(actions[i]))
-    if abs(actions[index]) > 1e-9:
-        raise PhaseRLError(f"env.actions: the baselines need a Δω = 0 action, got {actions}")
-    return index
 
 
 class PhaseLockingController(TensorDictModuleBase):

@@ -76,16 +76,16 @@ def evaluate_estimator(cfg: DictConfig, run: Run) -> None:
         # a buffer that fits the axis with the other sign than the labels' convention (a tie of
         # two lab components) puts a whole trajectory at pi: counted apart from the error
         reversed_axis = per_trajectory > math.pi / 2
+        others = float(per_trajectory[~reversed_axis].mean())
         calibrated, _ = calibrate(batch.positions, samples)
         portrait, _ = score(estimate_baseline("phase_portrait", calibrated, rate), batch, mask)
         results["buffer_errors"][str(samples)] = summary["mean"]
         results.setdefault("buffer_details", {})[str(samples)] = {
             "seconds": samples / rate, "lstm": summary, "phase_portrait": portrait,
-            "off_by_pi": int(reversed_axis.sum()), "lstm_others": float(per_trajectory[~reversed_axis].mean()),
+            "off_by_pi": int(reversed_axis.sum()), "lstm_others": others,
         }
         log.info("buffer l=%d (%.2f s): LSTM %.4f (%d trajectories off by pi, %.4f on the others), phase portrait %.4f",
-                 samples, samples / rate, summary["mean"], int(reversed_axis.sum()),
-                 float(per_trajectory[~reversed_axis].mean()), portrait["mean"])
+                 samples, samples / rate, summary["mean"], int(reversed_axis.sum()), others, portrait["mean"])
     results["buffer_set"] = sweep_set
     run.record(results)
     table = results_table(results)
