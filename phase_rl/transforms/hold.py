@@ -5,7 +5,7 @@ l + w samples), ``phase_est`` is a placeholder 0 and the observation built on it
 group is in phase. A decision on it would change the agent's frequency on nothing, and on a
 partly synchronised group those first decisions set the course of the whole trial
 (docs/decisions.md). So, while any oscillator of an env has no estimate yet, the action
-applied to that env is ``hold`` (the frequency change closest to 0).
+applied to that env is ``hold``, the action Δω = 0.
 """
 
 from __future__ import annotations
