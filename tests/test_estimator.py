@@ -100,6 +100,7 @@ def test_checkpoint_round_trip_and_errors(tmp_path, make_oscillation):
 def test_checkpoint_from_before_the_hand_over_keeps_its_features(tmp_path, make_oscillation):
     """A checkpoint saved before ``handover_s`` existed was trained on the running mean alone."""
     estimator = untrained()
+    estimator.config.features.handover_s = 20.0
     path = tmp_path / "estimator.pt"
     estimator.save(path)
     payload = torch.load(path, weights_only=False)
@@ -108,8 +109,7 @@ def test_checkpoint_from_before_the_hand_over_keeps_its_features(tmp_path, make_
     old = TrainedEstimator.load(tmp_path / "old.pt")
     assert old.config.features.handover_s is None and TrainedEstimator.load(path).config.features.handover_s == 20.0
     positions = torch.from_numpy(make_oscillation(seconds=6)[None])
-    without = untrained()
-    without.config.features.handover_s = None
+    without = untrained()  # handover_s: None by default
     torch.testing.assert_close(estimate_offline(old, positions, 3)[0], estimate_offline(without, positions, 3)[0], equal_nan=True)
     assert not torch.allclose(estimate_offline(old, positions, 3)[0], estimate_offline(estimator, positions, 3)[0], equal_nan=True)
 

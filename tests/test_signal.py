@@ -413,7 +413,7 @@ class TestFeatures:
             assert torch.equal(scaled_valid, valid) and torch.isfinite(scaled[110]).all()
 
     def test_short_buffer_counts_as_its_samples_and_the_centre_converges_in_a_cycle(self):
-        config = FeatureConfig()
+        config = FeatureConfig(handover_s=20.0)
         # a 3-sample buffer at the turning point: its centre is one amplitude off the true one
         offset = calibrated_sine(2000) - calibrated_sine(2000)[:3].mean(0)
         period = int(RATE / 0.6)
@@ -443,7 +443,7 @@ class TestFeatures:
         torch.testing.assert_close(long, whole, equal_nan=True)
 
     def test_a_one_sample_spike_does_not_stretch_the_envelope(self):
-        config = FeatureConfig()
+        config = FeatureConfig(handover_s=20.0)
         clean = calibrated_sine(600) - calibrated_sine(600)[:3].mean(0)
         spiked = clean.clone()
         spiked[150, 0] += 0.5  # a ghost marker 5 amplitudes away for one frame

@@ -2,8 +2,9 @@
 # Train phase_rl's estimator (model/lstm.yaml: streaming LSTM on adaptive features) on the
 # synthetic protocol extended to 84 training participants (data/synthetic_large.yaml; test
 # is still groups 4-6), then evaluate it online. The shipped checkpoint
-# (phase_rl/checkpoints/estimator.pt) is this run:
-#   python -m phase_rl.train +experiment=estimator trainer.supervised.checkpoint=phase_rl/checkpoints/estimator.pt
+# (phase_rl/checkpoints/estimator.pt) is this run with the centre's midrange hand-over on:
+#   python -m phase_rl.train +experiment=estimator model.features.handover_s=20 trainer.supervised.checkpoint=phase_rl/checkpoints/estimator.pt
+# and its config then set to handover_s: null, as it is served (docs/decisions.md).
 name: estimator
 stages: [estimator, estimator_eval]
 defaults:

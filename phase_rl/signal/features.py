@@ -28,10 +28,11 @@ Two scalings (``FeatureConfig.scale``):
   time constants or more, or a whole-trajectory calibration, the weights are the
   exponential average's from the start.
 
-  The running mean still averages partial cycles for a while after a short buffer, so the
-  centre the features are taken around (:func:`running_centre`) starts at the midrange of the
-  envelope of the positions seen, right once both turning points have passed, and hands
-  over to the running mean linearly as the evidence grows to ``handover_s`` seconds.
+  The running mean still averages partial cycles for a while after a short buffer. With
+  ``handover_s`` set (off by default) the centre the features are taken around
+  (:func:`running_centre`) starts at the midrange of the envelope of the positions seen,
+  right on an ellipse once both turning points have passed, and hands over to the running
+  mean linearly as the evidence grows to ``handover_s`` seconds.
 """
 
 from __future__ import annotations
@@ -59,9 +60,10 @@ class FeatureConfig:
     running_axis: bool = True
     prior_amplitude_m: float = 0.1
     prior_frequency_hz: float = 0.7
-    # after a buffer shorter than this, the centre starts from the envelope's midrange; None: the
-    # running mean from the start (checkpoints saved before the hand-over existed)
-    handover_s: float | None = 20.0
+    # after a buffer shorter than this, the centre starts from the envelope's midrange; None (the
+    # default): the running mean from the start. On real strokes the midrange is not their mean
+    # (docs/decisions.md), so it is for pure ellipses such as the closed loop's motion synthesis.
+    handover_s: float | None = None
 
     def __post_init__(self) -> None:
         if self.scale not in SCALES:
