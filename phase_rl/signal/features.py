@@ -87,7 +87,7 @@ class FeatureState:
     velocity_square: torch.Tensor  # [...] running mean squared velocity
     evidence: torch.Tensor  # [...] samples the running statistics stand for (buffer + seen since)
     upper: torch.Tensor  # [..., 3] envelope of the calibrated positions seen, slowly forgotten
-    lower: torch.Tensor  # [..., 3]
+    lower: torch.Tensor  # [..., 3] (kept at 0 while handover_s is None)
 
     @classmethod
     def initial(cls, batch_shape, config: FeatureConfig, dtype=torch.float32, device=None,
@@ -232,12 +232,12 @@ def feature_step(
         safe_velocity = velocity.masked_fill(torch.isnan(velocity), 0.0)
         centre = state.centre + seen_w * (safe - state.centre)
         centre2 = state.centre2 + (alpha2 * seen.to(position.dtype)).unsqueeze(-1) * (centre - state.centre2)
-        # a sample that jumps faster than the movement can (a marker swap, a ghost) would stretch
-        # the envelope for seconds: only plausible steps reach it
-        plausible = valid & ((safe_velocity**2).sum(-1) <= PLAUSIBLE_SPEED**2 * 2 * state.velocity_square)
-        upper, lower = _envelope(state.upper, state.lower, safe, plausible, rate)
         new_state.centre, new_state.centre2, new_state.evidence = centre, centre2, evidence
-        new_state.upper, new_state.lower = upper, lower
+        if config.handover_s is not None:  # the envelope only serves the hand-over
+            # a sample that jumps faster than the movement can (a marker swap, a ghost) would
+            # stretch the envelope for seconds: only plausible steps reach it
+            plausible = valid & ((safe_velocity**2).sum(-1) <= PLAUSIBLE_SPEED**2 * 2 * state.velocity_square)
+            new_state.upper, new_state.lower = _envelope(state.upper, state.lower, safe, plausible, rate)
         offset = safe - running_centre(new_state, rate, config)
         mean_square = state.mean_square + seen_w[..., 0] * ((offset**2).sum(-1) - state.mean_square)
         velocity_square = state.velocity_square + valid_w * ((safe_velocity**2).sum(-1) - state.velocity_square)
