@@ -412,28 +412,24 @@ class TestFeatures:
             scaled, scaled_valid = features_offline(positions, RATE, FeatureConfig(scale=scale))
             assert torch.equal(scaled_valid, valid) and torch.isfinite(scaled[110]).all()
 
-    def test_short_buffer_counts_as_its_samples_and_the_centre_converges_in_a_cycle(self):
+    def test_short_buffer_counts_as_its_samples_and_the_centre_converges_in_two_cycles(self):
         config = FeatureConfig(handover_s=20.0)
         # a 3-sample buffer at the turning point: its centre is one amplitude off the true one
         offset = calibrated_sine(2000) - calibrated_sine(2000)[:3].mean(0)
         period = int(RATE / 0.6)
 
-        def centre_error(calibration_samples, at):
+        def centre_error(calibration_samples, at, config=config):
             state = FeatureState.initial((), config, torch.float64, calibration_samples=calibration_samples)
             for t in range(at):
                 _, _, state = feature_step(state, offset[t], RATE, config)
             return float((running_centre(state, RATE, config) - offset.mean(0)).norm() / 0.1)
 
         assert centre_error(3, 0) > 0.9
-        # the buffer weighs as 3 samples, and the centre starts at the midrange of what was seen:
-        # right once both turning points have passed, where the running mean is still 0.2 off
-        assert centre_error(3, period) < 0.05
-        assert centre_error(3, 2 * period) < 0.05
-        mean_only = FeatureConfig(handover_s=None)
-        state = FeatureState.initial((), mean_only, torch.float64, calibration_samples=3)
-        for t in range(period):
-            _, _, state = feature_step(state, offset[t], RATE, mean_only)
-        assert float((running_centre(state, RATE, mean_only) - offset.mean(0)).norm() / 0.1) > 0.1
+        # the buffer weighs as 3 samples, and once a whole cycle has been timed the centre is its
+        # mean: right, where the running mean of everything seen is still off
+        assert centre_error(3, 2 * period) < 0.03
+        assert centre_error(3, 3 * period) < 0.03
+        assert centre_error(3, 2 * period, FeatureConfig(handover_s=None)) > 0.05
         cold = centre_error(None, 2 * period)  # a buffer worth "infinitely many" samples: slow relaxation
         assert cold > 0.5
         # a long buffer (or a whole trajectory) keeps the plain exponential weights from the start
@@ -442,23 +438,51 @@ class TestFeatures:
                        for samples in (handover, None))  # beyond the hand-over, no warm start
         torch.testing.assert_close(long, whole, equal_nan=True)
 
-    def test_a_one_sample_spike_does_not_stretch_the_envelope(self):
-        config = FeatureConfig(handover_s=20.0)
-        clean = calibrated_sine(600) - calibrated_sine(600)[:3].mean(0)
-        spiked = clean.clone()
-        spiked[150, 0] += 0.5  # a ghost marker 5 amplitudes away for one frame
+    @staticmethod
+    def _after_short_buffer(offset: torch.Tensor, config: FeatureConfig) -> FeatureState:
+        state = FeatureState.initial((), config, torch.float64, calibration_samples=3)
+        for t in range(len(offset)):
+            _, _, state = feature_step(state, offset[t], RATE, config)
+        return state
 
-        def final_state(offset):
-            state = FeatureState.initial((), config, torch.float64, calibration_samples=3)
+    def test_whole_cycle_centre_is_the_mean_of_an_asymmetric_stroke(self):
+        """A stroke whose midrange is not its mean (a person's): the centre is its mean."""
+        config = FeatureConfig(handover_s=20.0)
+        t = torch.arange(1000, dtype=torch.float64) / RATE
+        theta = 2 * math.pi * 0.7 * t
+        x = 0.1 * (torch.cos(theta) + 0.3 * torch.cos(2 * theta))  # mean 0, midrange 0.03 m
+        stroke = torch.stack([x, 0.02 * torch.sin(theta), torch.zeros_like(x)], -1) + 0.05
+        offset = stroke - stroke[:3].mean(0)
+        true_centre = 0.05 - stroke[:3].mean(0)
+        state = self._after_short_buffer(offset, config)
+        midrange = (offset.max(0).values + offset.min(0).values) / 2
+        assert float((midrange - true_centre).norm()) > 0.025  # what an envelope's midrange would give
+        assert state.cycles >= 8
+        assert float((running_centre(state, RATE, config) - true_centre).norm()) < 0.002
+
+    def test_whole_cycle_centre_bridges_a_short_gap_and_forgets_a_long_one(self):
+        config = FeatureConfig(handover_s=20.0)
+        clean = calibrated_sine(800) - calibrated_sine(800)[:3].mean(0)
+        short, long = clean.clone(), clean.clone()
+        short[400:412] = float("nan")  # 0.12 s: the samples are counted along the line across it
+        long[400:460] = float("nan")  # 0.6 s: the half cycles being timed are discarded
+
+        def centres(offset):
+            state, out = FeatureState.initial((), config, torch.float64, calibration_samples=3), []
             for t in range(len(offset)):
                 _, _, state = feature_step(state, offset[t], RATE, config)
-            return state
+                out.append(torch.cat([running_centre(state, RATE, config), state.cycles.unsqueeze(-1)]))
+            return torch.stack(out), state
 
-        with_spike, without = final_state(spiked), final_state(clean)
-        torch.testing.assert_close(with_spike.upper, without.upper)
-        torch.testing.assert_close(with_spike.lower, without.lower)
-        centre_shift = running_centre(with_spike, RATE, config) - running_centre(without, RATE, config)
-        assert float(centre_shift.norm()) < 0.03 * 0.1  # what is left is the running mean's 1/evidence share
+        (whole, whole_end), (bridged, bridged_end), (_, broken_end) = (centres(o) for o in (clean, short, long))
+        assert bridged_end.cycles == whole_end.cycles and broken_end.cycles < whole_end.cycles
+        # while the cycles spanning the short gap are the last ones, their mean is as without it
+        # (compared where the renewals, which may come a sample apart, have come in both)
+        same = (bridged[412:, 3] == whole[412:, 3]).nonzero()[:, 0] + 412
+        assert len(same) > 350 and float((bridged[same, :3] - whole[same, :3]).norm(dim=-1).max()) < 0.001
+        # right after the long gap no half cycle from before it is left (one may start right there)
+        _, after_long = centres(long[:461])
+        assert after_long.last_half_count == 0 and after_long.half_count <= 1
 
     @pytest.mark.parametrize("scale", ADAPTIVE_SCALES)
     def test_adaptive_scale_is_amplitude_invariant_after_transient(self, scale):

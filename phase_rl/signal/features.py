@@ -30,9 +30,9 @@ Two scalings (``FeatureConfig.scale``):
 
   The running mean still averages partial cycles for a while after a short buffer. With
   ``handover_s`` set (off by default) the centre the features are taken around
-  (:func:`running_centre`) starts at the midrange of the envelope of the positions seen,
-  right on an ellipse once both turning points have passed, and hands over to the running
-  mean linearly as the evidence grows to ``handover_s`` seconds.
+  (:func:`running_centre`) is, once a whole cycle has been seen, the mean over the last
+  whole cycle, which is the centre of any periodic stroke, symmetric or not; it hands over
+  to the running mean linearly as the evidence grows to ``handover_s`` seconds.
 """
 
 from __future__ import annotations
@@ -60,9 +60,8 @@ class FeatureConfig:
     running_axis: bool = True
     prior_amplitude_m: float = 0.1
     prior_frequency_hz: float = 0.7
-    # after a buffer shorter than this, the centre starts from the envelope's midrange; None (the
-    # default): the running mean from the start. On real strokes the midrange is not their mean
-    # (docs/decisions.md), so it is for pure ellipses such as the closed loop's motion synthesis.
+    # after a buffer shorter than this, the centre starts from the mean over the last whole cycle;
+    # None (the default): the running mean from the start (docs/decisions.md)
     handover_s: float | None = None
 
     def __post_init__(self) -> None:
@@ -86,8 +85,14 @@ class FeatureState:
     mean_square: torch.Tensor  # [...] running mean squared distance to the centre
     velocity_square: torch.Tensor  # [...] running mean squared velocity
     evidence: torch.Tensor  # [...] samples the running statistics stand for (buffer + seen since)
-    upper: torch.Tensor  # [..., 3] envelope of the calibrated positions seen, slowly forgotten
-    lower: torch.Tensor  # [..., 3] (kept at 0 while handover_s is None)
+    # the whole-cycle centre (all kept at 0 while handover_s is None); floats, not bools, for export
+    half_sum: torch.Tensor  # [..., 3] sum of the positions since the last crossing
+    half_count: torch.Tensor  # [...] their number (0: no half cycle being timed)
+    last_half_sum: torch.Tensor  # [..., 3] sum over the half cycle before
+    last_half_count: torch.Tensor  # [...] (0: none)
+    cycle_mean: torch.Tensor  # [..., 3] mean over the last whole cycle (two half cycles)
+    cycles: torch.Tensor  # [...] whole cycles seen
+    side: torch.Tensor  # [...] +1 / -1: above / below the centre by CYCLE_LEVEL at last; 0: not yet
 
     @classmethod
     def initial(cls, batch_shape, config: FeatureConfig, dtype=torch.float32, device=None,
@@ -111,8 +116,13 @@ class FeatureState:
             mean_square=torch.full(batch_shape, a2, dtype=dtype, device=device),
             velocity_square=torch.full(batch_shape, a2 * w2, dtype=dtype, device=device),
             evidence=_evidence(calibration_samples, batch_shape, dtype, device),
-            upper=torch.zeros(*batch_shape, 3, dtype=dtype, device=device),
-            lower=torch.zeros(*batch_shape, 3, dtype=dtype, device=device),
+            half_sum=torch.zeros(*batch_shape, 3, dtype=dtype, device=device),
+            half_count=torch.zeros(batch_shape, dtype=dtype, device=device),
+            last_half_sum=torch.zeros(*batch_shape, 3, dtype=dtype, device=device),
+            last_half_count=torch.zeros(batch_shape, dtype=dtype, device=device),
+            cycle_mean=torch.zeros(*batch_shape, 3, dtype=dtype, device=device),
+            cycles=torch.zeros(batch_shape, dtype=dtype, device=device),
+            side=torch.zeros(batch_shape, dtype=dtype, device=device),
         )
 
     def calibrated_by(self, rotation: torch.Tensor, samples) -> None:
@@ -167,27 +177,60 @@ def running_centre(state: FeatureState, rate: float, config: FeatureConfig) -> t
     """The centre ``[..., 3]`` the adaptive features are taken around.
 
     The running mean (``centre2``) averages partial cycles at first: after a short buffer it
-    is off by ~0.2 amplitudes for seconds. The midrange of the envelope is right as soon as
-    both turning points have been seen, so the centre starts there and hands over to the
-    running mean linearly as the evidence grows to ``handover_s`` (none after a longer
+    is off by ~0.2 amplitudes for seconds. The mean over a whole cycle is the centre of any
+    periodic stroke, so once a cycle has been seen the centre starts there and hands over to
+    the running mean linearly as the evidence grows to ``handover_s`` (none after a longer
     buffer or a whole-trajectory calibration).
     """
     if config.handover_s is None:
         return state.centre2
-    handover = (1.0 - state.evidence / (config.handover_s * rate)).clamp(min=0.0).unsqueeze(-1)
-    return state.centre2 + handover * ((state.upper + state.lower) / 2 - state.centre2)
+    handover = (1.0 - state.evidence / (config.handover_s * rate)).clamp(min=0.0) * state.cycles.clamp(max=1.0)
+    return state.centre2 + handover.unsqueeze(-1) * (state.cycle_mean - state.centre2)
 
 
-ENVELOPE_TIME_S = 30.0  # the envelope contracts towards its midrange with this time constant
-PLAUSIBLE_SPEED = 5.0  # steps faster than this many velocity amplitudes do not move the envelope
+CYCLE_LEVEL = 0.3  # half cycles are timed between crossings of +-0.3 amplitudes around the centre
+CYCLE_GAP_S = 0.25  # a longer gap discards the half cycles being timed
 
 
-def _envelope(upper, lower, position, taken, rate):
-    """The envelope ``[..., 3]`` of the ``taken`` positions, contracting slowly so that it follows drift."""
-    shrink = (1.0 - math.exp(-1.0 / (ENVELOPE_TIME_S * rate))) * (upper - lower) / 2
-    taken = taken.unsqueeze(-1)
-    return (torch.where(taken, torch.maximum(upper - shrink, position), upper),
-            torch.where(taken, torch.minimum(lower + shrink, position), lower))
+def _whole_cycle(state: FeatureState, position: torch.Tensor, seen: torch.Tensor, rate: float,
+                 config: FeatureConfig) -> dict:
+    """The whole-cycle statistics after ``position [..., 3]``.
+
+    Half cycles are timed by the position on the running axis, relative to the current
+    centre, crossing from below -``CYCLE_LEVEL`` amplitudes to above +``CYCLE_LEVEL`` or
+    back: the hysteresis keeps noise from timing false crossings, and positions, unlike the
+    velocity, are precise enough there. The last two half cycles make a whole one, so its
+    mean is known from 1 to 1.5 cycles after the start and renewed every half cycle. The
+    samples of a gap of up to ``CYCLE_GAP_S`` are counted as the straight line across it; a
+    longer gap discards the half cycles being timed.
+    """
+    dtype = position.dtype
+    timing = (state.half_count > 0).to(dtype)
+    missing = torch.where(seen, state.gap - 1, 0).clamp(min=0).to(dtype)  # lost just before this sample
+    kept = (missing <= CYCLE_GAP_S * rate).to(dtype)
+    bridge = missing.unsqueeze(-1) * (state.last_position + position) / 2
+    half_sum = state.half_sum + (timing * kept).unsqueeze(-1) * torch.where(seen.unsqueeze(-1), bridge, 0.0)
+    half_count = (state.half_count + timing * missing) * kept
+    last_half_count = state.last_half_count * kept
+
+    along = ((position - running_centre(state, rate, config)) * state.axis).sum(-1)
+    level = CYCLE_LEVEL * torch.sqrt(2 * state.mean_square)
+    side = torch.where(seen & (along > level), 1.0, torch.where(seen & (along < -level), -1.0, state.side))
+    crossing = (side != state.side) & (state.side != 0)
+    complete = crossing & (half_count > 0) & (last_half_count > 0)
+    whole = (state.last_half_sum + half_sum) / (last_half_count + half_count).clamp(min=1).unsqueeze(-1)
+    timing = (half_count > 0).to(dtype)
+    here = torch.where(seen.unsqueeze(-1), position, 0.0)
+    cross = crossing.unsqueeze(-1)
+    return dict(
+        side=side,
+        cycle_mean=torch.where(complete.unsqueeze(-1), whole, state.cycle_mean),
+        cycles=state.cycles + complete.to(dtype),
+        last_half_sum=torch.where(cross, half_sum, state.last_half_sum),
+        last_half_count=torch.where(crossing, half_count, last_half_count),
+        half_sum=torch.where(cross, here, half_sum + timing.unsqueeze(-1) * here),
+        half_count=torch.where(crossing, 1.0, half_count + timing * seen.to(dtype)),
+    )
 
 
 def feature_step(
@@ -214,8 +257,13 @@ def feature_step(
         mean_square=state.mean_square,
         velocity_square=state.velocity_square,
         evidence=state.evidence,
-        upper=state.upper,
-        lower=state.lower,
+        half_sum=state.half_sum,
+        half_count=state.half_count,
+        last_half_sum=state.last_half_sum,
+        last_half_count=state.last_half_count,
+        cycle_mean=state.cycle_mean,
+        cycles=state.cycles,
+        side=state.side,
     )
     if config.scale == "none":
         features = torch.cat([position, velocity], -1)
@@ -233,11 +281,9 @@ def feature_step(
         centre = state.centre + seen_w * (safe - state.centre)
         centre2 = state.centre2 + (alpha2 * seen.to(position.dtype)).unsqueeze(-1) * (centre - state.centre2)
         new_state.centre, new_state.centre2, new_state.evidence = centre, centre2, evidence
-        if config.handover_s is not None:  # the envelope only serves the hand-over
-            # a sample that jumps faster than the movement can (a marker swap, a ghost) would
-            # stretch the envelope for seconds: only plausible steps reach it
-            plausible = valid & ((safe_velocity**2).sum(-1) <= PLAUSIBLE_SPEED**2 * 2 * state.velocity_square)
-            new_state.upper, new_state.lower = _envelope(state.upper, state.lower, safe, plausible, rate)
+        if config.handover_s is not None:  # the whole-cycle centre only serves the hand-over
+            for name, value in _whole_cycle(state, safe, seen, rate, config).items():
+                setattr(new_state, name, value)
         offset = safe - running_centre(new_state, rate, config)
         mean_square = state.mean_square + seen_w[..., 0] * ((offset**2).sum(-1) - state.mean_square)
         velocity_square = state.velocity_square + valid_w * ((safe_velocity**2).sum(-1) - state.velocity_square)
