@@ -457,7 +457,7 @@ class TestFeatures:
         state = self._after_short_buffer(offset, config)
         midrange = (offset.max(0).values + offset.min(0).values) / 2
         assert float((midrange - true_centre).norm()) > 0.025  # what an envelope's midrange would give
-        assert state.cycles >= 8
+        assert state.cycle[3] == 1
         assert float((running_centre(state, RATE, config) - true_centre).norm()) < 0.002
 
     def test_whole_cycle_centre_bridges_a_short_gap_and_forgets_a_long_one(self):
@@ -468,21 +468,24 @@ class TestFeatures:
         long[400:460] = float("nan")  # 0.6 s: the half cycles being timed are discarded
 
         def centres(offset):
-            state, out = FeatureState.initial((), config, torch.float64, calibration_samples=3), []
+            """Centres ``[T, 3]``, whole cycles renewed so far ``[T]``, and the last state."""
+            state, out, cycles = FeatureState.initial((), config, torch.float64, calibration_samples=3), [], []
             for t in range(len(offset)):
                 _, _, state = feature_step(state, offset[t], RATE, config)
-                out.append(torch.cat([running_centre(state, RATE, config), state.cycles.unsqueeze(-1)]))
-            return torch.stack(out), state
+                out.append(running_centre(state, RATE, config))
+                cycles.append(state.cycle)
+            cycles = torch.stack(cycles)
+            return torch.stack(out), torch.cat([torch.zeros(1), (cycles[1:] != cycles[:-1]).any(-1).cumsum(0)]), state
 
-        (whole, whole_end), (bridged, bridged_end), (_, broken_end) = (centres(o) for o in (clean, short, long))
-        assert bridged_end.cycles == whole_end.cycles and broken_end.cycles < whole_end.cycles
+        (whole, whole_n, _), (bridged, bridged_n, _), (_, broken_n, _) = (centres(o) for o in (clean, short, long))
+        assert bridged_n[-1] == whole_n[-1] and broken_n[-1] < whole_n[-1]
         # while the cycles spanning the short gap are the last ones, their mean is as without it
         # (compared where the renewals, which may come a sample apart, have come in both)
-        same = (bridged[412:, 3] == whole[412:, 3]).nonzero()[:, 0] + 412
-        assert len(same) > 350 and float((bridged[same, :3] - whole[same, :3]).norm(dim=-1).max()) < 0.001
+        same = (bridged_n[412:] == whole_n[412:]).nonzero()[:, 0] + 412
+        assert len(same) > 350 and float((bridged[same] - whole[same]).norm(dim=-1).max()) < 0.001
         # right after the long gap no half cycle from before it is left (one may start right there)
-        _, after_long = centres(long[:461])
-        assert after_long.last_half_count == 0 and after_long.half_count <= 1
+        _, _, after_long = centres(long[:461])
+        assert after_long.last_half[3] == 0 and after_long.half[3] <= 1
 
     @pytest.mark.parametrize("scale", ADAPTIVE_SCALES)
     def test_adaptive_scale_is_amplitude_invariant_after_transient(self, scale):

@@ -86,12 +86,9 @@ class FeatureState:
     velocity_square: torch.Tensor  # [...] running mean squared velocity
     evidence: torch.Tensor  # [...] samples the running statistics stand for (buffer + seen since)
     # the whole-cycle centre (all kept at 0 while handover_s is None); floats, not bools, for export
-    half_sum: torch.Tensor  # [..., 3] sum of the positions since the last crossing
-    half_count: torch.Tensor  # [...] their number (0: no half cycle being timed)
-    last_half_sum: torch.Tensor  # [..., 3] sum over the half cycle before
-    last_half_count: torch.Tensor  # [...] (0: none)
-    cycle_mean: torch.Tensor  # [..., 3] mean over the last whole cycle (two half cycles)
-    cycles: torch.Tensor  # [...] whole cycles seen
+    half: torch.Tensor  # [..., 4] sum of the positions since the last crossing, and their number
+    last_half: torch.Tensor  # [..., 4] the same over the half cycle before (number 0: none)
+    cycle: torch.Tensor  # [..., 4] mean over the last whole cycle (two half cycles), and 1 once there is one
     side: torch.Tensor  # [...] +1 / -1: above / below the centre by CYCLE_LEVEL at last; 0: not yet
 
     @classmethod
@@ -116,12 +113,9 @@ class FeatureState:
             mean_square=torch.full(batch_shape, a2, dtype=dtype, device=device),
             velocity_square=torch.full(batch_shape, a2 * w2, dtype=dtype, device=device),
             evidence=_evidence(calibration_samples, batch_shape, dtype, device),
-            half_sum=torch.zeros(*batch_shape, 3, dtype=dtype, device=device),
-            half_count=torch.zeros(batch_shape, dtype=dtype, device=device),
-            last_half_sum=torch.zeros(*batch_shape, 3, dtype=dtype, device=device),
-            last_half_count=torch.zeros(batch_shape, dtype=dtype, device=device),
-            cycle_mean=torch.zeros(*batch_shape, 3, dtype=dtype, device=device),
-            cycles=torch.zeros(batch_shape, dtype=dtype, device=device),
+            half=torch.zeros(*batch_shape, 4, dtype=dtype, device=device),
+            last_half=torch.zeros(*batch_shape, 4, dtype=dtype, device=device),
+            cycle=torch.zeros(*batch_shape, 4, dtype=dtype, device=device),
             side=torch.zeros(batch_shape, dtype=dtype, device=device),
         )
 
@@ -184,17 +178,28 @@ def running_centre(state: FeatureState, rate: float, config: FeatureConfig) -> t
     """
     if config.handover_s is None:
         return state.centre2
-    handover = (1.0 - state.evidence / (config.handover_s * rate)).clamp(min=0.0) * state.cycles.clamp(max=1.0)
-    return state.centre2 + handover.unsqueeze(-1) * (state.cycle_mean - state.centre2)
+    handover = (1.0 - state.evidence.unsqueeze(-1) / (config.handover_s * rate)).clamp(min=0.0) * state.cycle[..., 3:]
+    return state.centre2 + handover * (state.cycle[..., :3] - state.centre2)
 
 
 CYCLE_LEVEL = 0.3  # half cycles are timed between crossings of +-0.3 amplitudes around the centre
 CYCLE_GAP_S = 0.25  # a longer gap discards the half cycles being timed
 
 
+def _in_handover(state: FeatureState, rate: float, config: FeatureConfig) -> bool:
+    """Whether any entry may still need the whole-cycle centre. Once every entry's evidence
+    is past the hand-over its weight is 0 for good, and the eager step skips its ~35
+    operations; a traced or compiled step keeps them (no data-dependent branch)."""
+    if config.handover_s is None:
+        return False
+    if torch.jit.is_tracing() or torch.compiler.is_compiling() or torch.onnx.is_in_onnx_export():
+        return True
+    return bool((state.evidence < config.handover_s * rate).any())
+
+
 def _whole_cycle(state: FeatureState, position: torch.Tensor, seen: torch.Tensor, rate: float,
                  config: FeatureConfig) -> dict:
-    """The whole-cycle statistics after ``position [..., 3]``.
+    """The whole-cycle statistics after ``position [..., 3]`` (finite; ``seen [...]``: measured).
 
     Half cycles are timed by the position on the running axis, relative to the current
     centre, crossing from below -``CYCLE_LEVEL`` amplitudes to above +``CYCLE_LEVEL`` or
@@ -204,32 +209,26 @@ def _whole_cycle(state: FeatureState, position: torch.Tensor, seen: torch.Tensor
     samples of a gap of up to ``CYCLE_GAP_S`` are counted as the straight line across it; a
     longer gap discards the half cycles being timed.
     """
-    dtype = position.dtype
-    timing = (state.half_count > 0).to(dtype)
-    missing = torch.where(seen, state.gap - 1, 0).clamp(min=0).to(dtype)  # lost just before this sample
-    kept = (missing <= CYCLE_GAP_S * rate).to(dtype)
-    bridge = missing.unsqueeze(-1) * (state.last_position + position) / 2
-    half_sum = state.half_sum + (timing * kept).unsqueeze(-1) * torch.where(seen.unsqueeze(-1), bridge, 0.0)
-    half_count = (state.half_count + timing * missing) * kept
-    last_half_count = state.last_half_count * kept
+    one = torch.ones_like(position[..., :1])
+    seen_w = seen.unsqueeze(-1).to(position.dtype)
+    here = torch.cat([position, one], -1) * seen_w  # [..., 4]: the sample and its count
+    missing = (state.gap.unsqueeze(-1) - 1).clamp(min=0).to(position.dtype) * seen_w  # lost just before it
+    kept = missing <= CYCLE_GAP_S * rate
+    bridge = missing * (torch.cat([state.last_position, one], -1) + here) / 2
+    half = torch.where(kept, state.half + (state.half[..., 3:] > 0) * bridge, 0.0)
+    last_half = torch.where(kept, state.last_half, 0.0)
 
     along = ((position - running_centre(state, rate, config)) * state.axis).sum(-1)
     level = CYCLE_LEVEL * torch.sqrt(2 * state.mean_square)
     side = torch.where(seen & (along > level), 1.0, torch.where(seen & (along < -level), -1.0, state.side))
-    crossing = (side != state.side) & (state.side != 0)
-    complete = crossing & (half_count > 0) & (last_half_count > 0)
-    whole = (state.last_half_sum + half_sum) / (last_half_count + half_count).clamp(min=1).unsqueeze(-1)
-    timing = (half_count > 0).to(dtype)
-    here = torch.where(seen.unsqueeze(-1), position, 0.0)
-    cross = crossing.unsqueeze(-1)
+    crossing = ((side != state.side) & (state.side != 0)).unsqueeze(-1)
+    whole = last_half + half
+    complete = crossing & (half[..., 3:] > 0) & (last_half[..., 3:] > 0)
     return dict(
         side=side,
-        cycle_mean=torch.where(complete.unsqueeze(-1), whole, state.cycle_mean),
-        cycles=state.cycles + complete.to(dtype),
-        last_half_sum=torch.where(cross, half_sum, state.last_half_sum),
-        last_half_count=torch.where(crossing, half_count, last_half_count),
-        half_sum=torch.where(cross, here, half_sum + timing.unsqueeze(-1) * here),
-        half_count=torch.where(crossing, 1.0, half_count + timing * seen.to(dtype)),
+        cycle=torch.where(complete, torch.cat([whole[..., :3] / whole[..., 3:].clamp(min=1), one], -1), state.cycle),
+        last_half=torch.where(crossing, half, last_half),
+        half=torch.where(crossing, here, half + (half[..., 3:] > 0) * here),
     )
 
 
@@ -257,12 +256,9 @@ def feature_step(
         mean_square=state.mean_square,
         velocity_square=state.velocity_square,
         evidence=state.evidence,
-        half_sum=state.half_sum,
-        half_count=state.half_count,
-        last_half_sum=state.last_half_sum,
-        last_half_count=state.last_half_count,
-        cycle_mean=state.cycle_mean,
-        cycles=state.cycles,
+        half=state.half,
+        last_half=state.last_half,
+        cycle=state.cycle,
         side=state.side,
     )
     if config.scale == "none":
@@ -281,7 +277,7 @@ def feature_step(
         centre = state.centre + seen_w * (safe - state.centre)
         centre2 = state.centre2 + (alpha2 * seen.to(position.dtype)).unsqueeze(-1) * (centre - state.centre2)
         new_state.centre, new_state.centre2, new_state.evidence = centre, centre2, evidence
-        if config.handover_s is not None:  # the whole-cycle centre only serves the hand-over
+        if _in_handover(state, rate, config):  # the whole-cycle centre only serves the hand-over
             for name, value in _whole_cycle(state, safe, seen, rate, config).items():
                 setattr(new_state, name, value)
         offset = safe - running_centre(new_state, rate, config)
