@@ -487,6 +487,17 @@ class TestFeatures:
         _, _, after_long = centres(long[:461])
         assert after_long.last_half[3] == 0 and after_long.half[3] <= 1
 
+    def test_skipping_the_whole_cycle_after_the_hand_over_changes_no_feature(self, monkeypatch):
+        config = FeatureConfig(handover_s=4.0)  # evidence passes 400 samples two thirds through
+        offset = calibrated_sine(600) - calibrated_sine(600)[:3].mean(0)
+        frame = torch.eye(3, dtype=torch.float64)
+        skipped, _ = features_offline(offset, RATE, config, frame, calibration_samples=3)
+        monkeypatch.setattr(features_module, "_in_handover", lambda state, rate, config: True)
+        computed, _ = features_offline(offset, RATE, config, frame, calibration_samples=3)
+        torch.testing.assert_close(skipped, computed, rtol=0, atol=0, equal_nan=True)
+        short, _ = features_offline(offset, RATE, FeatureConfig(handover_s=None), frame, calibration_samples=3)
+        assert not torch.allclose(short[250:390], computed[250:390])  # the hand-over did act before
+
     @pytest.mark.parametrize("scale", ADAPTIVE_SCALES)
     def test_adaptive_scale_is_amplitude_invariant_after_transient(self, scale):
         config = FeatureConfig(scale=scale)
