@@ -2,9 +2,11 @@
 # Train phase_rl's estimator (model/lstm.yaml: streaming LSTM on adaptive features) on the
 # synthetic protocol extended to 84 training participants (data/synthetic_large.yaml; test
 # is still groups 4-6), then evaluate it online. The shipped checkpoint
-# (phase_rl/checkpoints/estimator.pt) is this run with the centre's midrange hand-over on:
-#   python -m phase_rl.train +experiment=estimator model.features.handover_s=20 trainer.supervised.checkpoint=phase_rl/checkpoints/estimator.pt
-# and its config then set to handover_s: null, as it is served (docs/decisions.md).
+# (phase_rl/checkpoints/estimator.pt) is the fifth session's 10-epoch run of this experiment,
+# trained with the centre hand-over of that session (an envelope midrange, since replaced by
+# the whole-cycle mean) and served with today's (docs/decisions.md). A 20-epoch run
+# (trainer.supervised.epochs=20) fits the synthetic people better and a real recording worse,
+# and is not shipped (docs/results.md).
 name: estimator
 stages: [estimator, estimator_eval]
 defaults:

@@ -10,3 +10,4 @@ features:
   scale: adaptive
   time_constant_s: 3.0
   running_axis: true
+  handover_s: 20.0  # the whole-cycle centre after a buffer shorter than 20 s (docs/decisions.md)

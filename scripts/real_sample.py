@@ -1,0 +1,73 @@
+"""Estimators on the one real recording in reach: the Vicon Nexus sample (HAN1, HAN2).
+
+    python scripts/real_sample.py [--checkpoint PATH ...] [--file CSV]
+
+The shipped LSTM (and each ``--checkpoint``) and the baselines, online, with a
+whole-trajectory calibration and with a 2 s buffer (l = 200), against the PCA + Hilbert
+labels of the recording itself. Scored from 2.5 to 5.5 s of the 6 s recording: the labels'
+edges and the buffer leave nothing else. Two markers over 3 s: a check against regressions.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from phase_rl.data.recordings import read_vicon_csv
+from phase_rl.estimator import calibrate, estimate_offline
+from phase_rl.modules.estimator import TrainedEstimator
+from phase_rl.signal.baselines import estimate_baseline
+from phase_rl.signal.circular import circular_error
+from phase_rl.signal.labels import phase_labels
+
+SAMPLE = Path(__file__).resolve().parents[1] / "tests" / "data" / "vicon_nexus_trajectories.csv"
+MARKERS = ("HAN1", "HAN2")
+BUFFERS = (None, 200)
+SCORED = slice(250, 550)
+BASELINES = ("phase_portrait", "echt", "afo")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--checkpoint", nargs="*", default=[], help="more estimator checkpoints")
+    parser.add_argument("--file", type=Path, default=SAMPLE, help="a Vicon Nexus CSV with HAN1 and HAN2")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    recordings = []
+    for marker in MARKERS:
+        trajectory = read_vicon_csv(args.file, marker)
+        positions = torch.as_tensor(np.asarray(trajectory.positions), dtype=torch.float64)[None]
+        recordings.append((positions, phase_labels(positions[0], trajectory.rate), trajectory.rate))
+
+    def score(phases, labels) -> str:
+        error = circular_error(torch.as_tensor(phases).double().reshape(-1), labels)
+        return f"{float(error[SCORED].nanmean()):.3f}"
+
+    rows = {}
+    for path in [None, *args.checkpoint]:
+        estimator = TrainedEstimator.load(path)
+        rows[path or "phase_rl LSTM (shipped)"] = [
+            score(estimate_offline(estimator, positions, l)[0], labels)
+            for positions, labels, _ in recordings for l in BUFFERS
+        ]
+    for name in BASELINES:
+        cells = []
+        for positions, labels, rate in recordings:
+            for l in BUFFERS:
+                calibrated, _ = calibrate(positions, l)
+                if l:
+                    calibrated[:, : l - 1] = float("nan")  # nothing before the buffer is full
+                cells.append(score(estimate_baseline(name, calibrated[0].numpy(), rate), labels))
+        rows[name] = cells
+    columns = [f"{m}, {'whole trajectory' if l is None else f'l = {l}'}" for m in MARKERS for l in BUFFERS]
+    print("| estimator | " + " | ".join(columns) + " |")
+    print("| --- " * (len(columns) + 1) + "|")
+    for name, cells in rows.items():
+        print(f"| {name} | " + " | ".join(cells) + " |")
+
+
+if __name__ == "__main__":
+    main()
