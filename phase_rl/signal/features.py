@@ -29,7 +29,8 @@ Two scalings (``FeatureConfig.scale``):
   exponential average's from the start.
 
   The running mean still averages partial cycles for a while after a short buffer. With
-  ``handover_s`` set (off by default) the centre the features are taken around
+  ``handover_s`` set (None in this dataclass; 20 s in ``conf/model/lstm.yaml`` and the
+  shipped estimator) the centre the features are taken around
   (:func:`running_centre`) is, once a whole cycle has been seen, the mean over the last
   whole cycle, which is the centre of any periodic stroke, symmetric or not; it hands over
   to the running mean linearly as the evidence grows to ``handover_s`` seconds.
@@ -61,7 +62,8 @@ class FeatureConfig:
     prior_amplitude_m: float = 0.1
     prior_frequency_hz: float = 0.7
     # after a buffer shorter than this, the centre starts from the mean over the last whole cycle;
-    # None (the default): the running mean from the start (docs/decisions.md)
+    # None: the running mean from the start, as a checkpoint saved before it existed was trained
+    # (docs/decisions.md)
     handover_s: float | None = None
 
     def __post_init__(self) -> None:
