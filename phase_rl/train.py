@@ -47,7 +47,8 @@ def resolve_stage(name: str):
 def run_stages(cfg: DictConfig, run_dir: Path) -> Run:
     """Run every stage of ``cfg.stages`` in ``run_dir``; returns the finished Run."""
     stages = [resolve_stage(name) for name in cfg.stages]
-    OmegaConf.to_object(cfg.model)  # the model schema's own checks, before anything is written
+    OmegaConf.to_object(cfg.model)  # the schemas' own checks, before anything is written
+    OmegaConf.to_object(cfg.trainer)
     run = Run(dir=run_dir)
     if cfg.resume:  # the training stages continue from their states (phase_rl.trainers.checkpointing)
         from phase_rl.trainers.checkpointing import check_resumable

@@ -74,6 +74,20 @@ def window_indices(valid_features: torch.Tensor, labels: torch.Tensor, window: i
     return usable.nonzero()
 
 
+def stream_start_indices(valid_features: torch.Tensor, labels: torch.Tensor, window: int) -> torch.Tensor:
+    """``[K, 2]`` (trajectory, end sample) of the window that begins at each trajectory's first
+    valid feature, where the stream (feature and network state) begins; none for a trajectory
+    whose first ``window`` features are not all valid and labelled."""
+    first = valid_features.to(torch.int8).argmax(-1)
+    end = first + window - 1
+    rows = torch.arange(valid_features.shape[0])
+    inside = valid_features.any(-1) & (end < valid_features.shape[-1])
+    rows, end = rows[inside], end[inside]
+    usable = (run_length(valid_features[rows]) >= window) & torch.isfinite(labels[rows])
+    keep = usable[torch.arange(len(rows)), end]
+    return torch.stack([rows[keep], end[keep]], -1)
+
+
 def gather_windows(features: torch.Tensor, index: torch.Tensor, window: int) -> torch.Tensor:
     """Windows ``[K, window, F]`` ending at ``index [K, 2]`` of ``features [N, T, F]``."""
     offsets = torch.arange(-window + 1, 1)

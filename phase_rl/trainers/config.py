@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from phase_rl.errors import PhaseRLError
+
 
 @dataclass
 class SupervisedConfig:
@@ -19,10 +21,24 @@ class SupervisedConfig:
     validation_windows: int = 8192
     calibration: str = "trajectory"  # "trajectory" or "mixed" (also random first-l buffers)
     buffer_samples: list[int] = field(default_factory=lambda: [10, 20, 50, 100, 200, 300])
+    # the share of each epoch's sequences that begin where a stream begins (fresh feature and
+    # LSTM state), and, in mixed mode, how many extra copies of each training trajectory start
+    # a stream at a random sample (calibrated on the l samples from there); 0: uniform windows only
+    stream_start_share: float = 0.0
+    stream_start_copies: int = 0
     logger: str = "csv"  # a torchrl logger: csv, tensorboard
     log_every: int = 200
     save_every: int = 500  # optimiser steps between training states (also one at each epoch end); 0: never
     checkpoint: str | None = None  # where to also copy the best checkpoint (e.g. the shipped one)
+
+    def __post_init__(self) -> None:
+        if self.calibration not in ("trajectory", "mixed"):
+            raise PhaseRLError(f"trainer.supervised.calibration: must be 'trajectory' or 'mixed', got {self.calibration!r}")
+        if not 0.0 <= self.stream_start_share < 1.0:
+            raise PhaseRLError(f"trainer.supervised.stream_start_share: must be in [0, 1), got {self.stream_start_share!r}")
+        if self.stream_start_copies < 0 or (self.stream_start_copies and self.calibration != "mixed"):
+            raise PhaseRLError("trainer.supervised.stream_start_copies: must be >= 0, and 0 unless calibration=mixed "
+                               f"(they are buffer calibrations), got {self.stream_start_copies!r}")
 
 
 @dataclass

@@ -22,7 +22,7 @@ from torchrl.record.loggers import get_logger
 from tqdm import tqdm
 
 from phase_rl.data.dataset import load_dataset, split_dataset
-from phase_rl.data.windows import LabelledBatch, gather_windows, window_indices
+from phase_rl.data.windows import LabelledBatch, gather_windows, stream_start_indices, window_indices
 from phase_rl.estimator import calibrate, trajectory_features
 from phase_rl.modules.estimator import TrainedEstimator, estimator_config_from
 from phase_rl.run import Run
@@ -64,18 +64,61 @@ def calibrated_copies(
     return copies
 
 
-class WindowSet:
-    """Every trainable window of a set: features ``[N, T, 6]`` and (trajectory, sample) indices."""
+def stream_start_copies(
+    batch: LabelledBatch, buffer_samples: list[int], copies: int, span: int, seed: int
+) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+    """``copies`` copies of every trajectory whose stream begins at a random sample s, as an
+    online user's may begin anywhere in a movement: calibrated on a buffer of the l samples
+    from s (l drawn from ``buffer_samples``), nothing seen before s + l - 1, and ``span``
+    samples left after that where the trajectory is long enough."""
+    rng = random.Random(seed + 1)
+    result = []
+    for _ in range(copies):
+        calibrated = torch.full_like(batch.positions, float("nan"))
+        rotations, lengths = [], []
+        for i in range(batch.positions.shape[0]):
+            samples = rng.choice(buffer_samples)
+            start = rng.randrange(max(0, int(batch.lengths[i]) - span - samples) + 1)
+            piece, rotation = calibrate(batch.positions[i : i + 1, start:], samples)
+            piece[:, : samples - 1] = float("nan")
+            calibrated[i : i + 1, start:] = piece
+            rotations.append(rotation)
+            lengths.append(samples)
+        result.append((calibrated, torch.cat(rotations), torch.tensor(lengths)))
+    return result
 
-    def __init__(self, features: torch.Tensor, valid: torch.Tensor, labels: torch.Tensor, length: int):
+
+class WindowSet:
+    """The trainable windows of a set: features ``[N, T, 6]`` and (trajectory, sample) indices.
+
+    ``index`` holds every window of the first ``pool_rows`` trajectories (all of them by
+    default), drawn uniformly; ``starts`` the window that begins each trajectory's stream,
+    of every row (also those past ``pool_rows``, which are there for their start only).
+    """
+
+    def __init__(self, features: torch.Tensor, valid: torch.Tensor, labels: torch.Tensor, length: int,
+                 pool_rows: int | None = None):
         self.features, self.labels, self.length = features, labels, length
-        self.index = window_indices(valid, labels, length)
+        pool = slice(0, pool_rows)
+        self.index = window_indices(valid[pool], labels[pool], length)
+        self.starts = stream_start_indices(valid, labels, length)
+        self._all = torch.cat([self.index, self.starts])
 
     def __len__(self) -> int:
         return len(self.index)
 
+    def draw(self, count: int, start_share: float, generator: torch.Generator) -> torch.Tensor:
+        """``count`` rows for an epoch, in order: uniform windows without replacement, and
+        ``start_share`` of them stream starts (with replacement; rows past ``len(self)``)."""
+        starts = round(start_share * count) if len(self.starts) else 0
+        uniform = torch.randperm(len(self.index), generator=generator)[: count - starts]
+        if not starts:
+            return uniform
+        drawn = torch.cat([uniform, len(self.index) + torch.randint(len(self.starts), (starts,), generator=generator)])
+        return drawn[torch.randperm(count, generator=generator)]
+
     def batch(self, rows: torch.Tensor, estimator: TrainedEstimator) -> tuple[torch.Tensor, torch.Tensor]:
-        index = self.index[rows]
+        index = self._all[rows]
         windows = estimator.normalise(gather_windows(self.features, index, self.length))
         if estimator.config.streaming:
             labels = self.labels[index[:, :1], index[:, 1:] + torch.arange(-self.length + 1, 1)]
@@ -97,20 +140,23 @@ def window_loss(estimator: TrainedEstimator, windows: torch.Tensor, target: torc
 def build_window_sets(cfg: DictConfig) -> tuple[dict[str, WindowSet], Normaliser, float]:
     """Label, calibrate and featurise train and val; fit the normaliser on them only."""
     model_cfg = estimator_config_from(cfg.model)
+    train_cfg = cfg.trainer.supervised
     splits = split_dataset(load_dataset(cfg.data), cfg.data.split)
+    length = train_cfg.sequence_length if model_cfg.streaming else model_cfg.window
     raw: dict[str, tuple] = {}
     for name in ("train", "val"):
         batch = LabelledBatch.from_trajectories(splits[name])
-        copies = calibrated_copies(
-            batch, cfg.trainer.supervised.calibration, list(cfg.trainer.supervised.buffer_samples), cfg.seed
-        )
+        copies = calibrated_copies(batch, train_cfg.calibration, list(train_cfg.buffer_samples), cfg.seed)
+        if name == "train" and train_cfg.stream_start_copies:
+            copies += stream_start_copies(batch, list(train_cfg.buffer_samples), train_cfg.stream_start_copies,
+                                          length, cfg.seed)
         pairs = [trajectory_features(c, batch.rate, model_cfg.features, frame, lengths) for c, frame, lengths in copies]
         features = torch.cat([f for f, _ in pairs])
         valid = torch.cat([v for _, v in pairs])
-        raw[name] = (features, valid, batch.labels.repeat(len(copies), 1), batch.rate)
-    normaliser = Normaliser.fit(torch.cat([raw["train"][0].flatten(0, 1), raw["val"][0].flatten(0, 1)]))
-    length = cfg.trainer.supervised.sequence_length if model_cfg.streaming else model_cfg.window
-    sets = {name: WindowSet(f, v, labels, length) for name, (f, v, labels, _) in raw.items()}
+        pool_rows = len(batch.names) * (2 if train_cfg.calibration == "mixed" else 1)
+        raw[name] = (features, valid, batch.labels.repeat(len(copies), 1), batch.rate, pool_rows)
+    normaliser = Normaliser.fit(torch.cat([raw[name][0][: raw[name][4]].flatten(0, 1) for name in ("train", "val")]))
+    sets = {name: WindowSet(f, v, labels, length, pool_rows) for name, (f, v, labels, _, pool_rows) in raw.items()}
     return sets, normaliser, raw["train"][3]
 
 
@@ -202,8 +248,8 @@ def train_estimator(cfg: DictConfig, run: Run) -> None:
     for epoch in range(progress.epoch, train_cfg.epochs):
         estimator.train()
         if progress.order is None:
-            drawn = torch.randperm(len(sets["train"]), generator=generator)
-            progress.order = drawn[: steps_per_epoch * train_cfg.batch_size]
+            progress.order = sets["train"].draw(steps_per_epoch * train_cfg.batch_size,
+                                                train_cfg.stream_start_share, generator)
         batches = progress.order.view(steps_per_epoch, -1)[progress.step_in_epoch :]
         bar = tqdm(batches, desc=f"epoch {epoch + 1}/{train_cfg.epochs}", disable=not cfg.progress,
                    initial=progress.step_in_epoch, total=steps_per_epoch)

@@ -1,0 +1,63 @@
+"""The sequences the estimator is trained on: uniform windows and the starts of streams."""
+
+import numpy as np
+import torch
+
+from phase_rl.data.windows import LabelledBatch, stream_start_indices, window_indices
+from phase_rl.data.trajectory import Trajectory
+from phase_rl.estimator import calibrate
+from phase_rl.trainers.supervised import WindowSet, stream_start_copies
+
+
+def batch_of(make_oscillation, n=3, seconds=12.0):
+    trajectories = [Trajectory(positions=make_oscillation(seconds=seconds + s, seed=s), rate=100.0)
+                    for s in range(n)]
+    return LabelledBatch.from_trajectories(trajectories)
+
+
+def test_stream_start_is_the_window_from_the_first_valid_feature():
+    valid = torch.zeros(3, 50, dtype=torch.bool)
+    valid[0, 5:] = True  # the stream begins at sample 5
+    valid[1, 2:] = True
+    valid[1, 6] = False  # a gap inside its first window: no start
+    valid[2, 40:] = True  # too close to the end for a window of 20
+    starts = stream_start_indices(valid, torch.zeros(3, 50), 20)
+    assert starts.tolist() == [[0, 24]]
+    assert [0, 24] in window_indices(valid, torch.zeros(3, 50), 20).tolist()  # an ordinary window too
+
+
+def test_epoch_draw_mixes_stream_starts_into_uniform_windows():
+    valid = torch.ones(4, 60, dtype=torch.bool)
+    windows = WindowSet(torch.zeros(4, 60, 6), valid, torch.zeros(4, 60), 10, pool_rows=2)
+    assert len(windows) == 2 * 51 and len(windows.starts) == 4  # the rows past the pool give their start only
+
+    plain = windows.draw(40, 0.0, torch.Generator().manual_seed(3))
+    torch.testing.assert_close(plain, torch.randperm(len(windows), generator=torch.Generator().manual_seed(3))[:40])
+
+    mixed = windows.draw(40, 0.25, torch.Generator().manual_seed(3))
+    starts = mixed[mixed >= len(windows)]
+    assert len(mixed) == 40 and len(starts) == 10
+    assert len(set(mixed[mixed < len(windows)].tolist())) == 30  # uniform rows without replacement
+    ends = windows._all[starts]
+    assert (ends[:, 1] == 9).all()  # each begins at its row's first sample
+
+
+def test_stream_start_copies_begin_anywhere_calibrated_on_their_own_buffer(make_oscillation):
+    batch = batch_of(make_oscillation)
+    copies = stream_start_copies(batch, [20, 50], copies=2, span=300, seed=0)
+    assert len(copies) == 2
+    starts = set()
+    for calibrated, rotations, lengths in copies:
+        for i in range(3):
+            seen = torch.isfinite(calibrated[i]).all(-1).nonzero()[:, 0]
+            first, samples = int(seen[0]), int(lengths[i])
+            start = first - samples + 1  # where this copy's recording began
+            starts.add(start)
+            assert samples in (20, 50) and start >= 0
+            assert int(batch.lengths[i]) - first >= 300  # a whole training sequence after it
+            expected, rotation = calibrate(batch.positions[i : i + 1, start:], samples)
+            torch.testing.assert_close(rotations[i], rotation[0])
+            torch.testing.assert_close(calibrated[i, first:], expected[0, samples - 1 :], equal_nan=True)
+    assert len(starts) > 1  # random places, not the recording's start
+    np.testing.assert_array_equal(copies[0][0].isnan().numpy(),
+                                  stream_start_copies(batch, [20, 50], 2, 300, 0)[0][0].isnan().numpy())  # seeded
