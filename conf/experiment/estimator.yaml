@@ -6,7 +6,11 @@
 # trained with the centre hand-over of that session (an envelope midrange, since replaced by
 # the whole-cycle mean) and served with today's (docs/decisions.md). A 20-epoch run
 # (trainer.supervised.epochs=20) fits the synthetic people better and a real recording worse,
-# and is not shipped (docs/results.md).
+# and is not shipped (docs/results.md). Run today, this experiment gives validation 0.0640 and
+# test 0.0730 (the shipped network: 0.0651 / 0.0706). Adding
+# trainer.supervised.stream_start_share=0.2 trainer.supervised.stream_start_copies=3 trains
+# on the starts of streams: better after a short buffer and in the closed loop, not on the
+# test set or the real recording (docs/decisions.md).
 name: estimator
 stages: [estimator, estimator_eval]
 defaults:

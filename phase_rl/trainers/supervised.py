@@ -138,7 +138,8 @@ def window_loss(estimator: TrainedEstimator, windows: torch.Tensor, target: torc
 
 
 def build_window_sets(cfg: DictConfig) -> tuple[dict[str, WindowSet], Normaliser, float]:
-    """Label, calibrate and featurise train and val; fit the normaliser on them only."""
+    """Label, calibrate and featurise train and val; fit the normaliser on them only
+    (the rows of their uniform windows, not the stream-start copies)."""
     model_cfg = estimator_config_from(cfg.model)
     train_cfg = cfg.trainer.supervised
     splits = split_dataset(load_dataset(cfg.data), cfg.data.split)
@@ -147,13 +148,13 @@ def build_window_sets(cfg: DictConfig) -> tuple[dict[str, WindowSet], Normaliser
     for name in ("train", "val"):
         batch = LabelledBatch.from_trajectories(splits[name])
         copies = calibrated_copies(batch, train_cfg.calibration, list(train_cfg.buffer_samples), cfg.seed)
+        pool_rows = len(copies) * len(batch.names)  # the rows whose every window is drawn
         if name == "train" and train_cfg.stream_start_copies:
             copies += stream_start_copies(batch, list(train_cfg.buffer_samples), train_cfg.stream_start_copies,
                                           length, cfg.seed)
         pairs = [trajectory_features(c, batch.rate, model_cfg.features, frame, lengths) for c, frame, lengths in copies]
         features = torch.cat([f for f, _ in pairs])
         valid = torch.cat([v for _, v in pairs])
-        pool_rows = len(batch.names) * (2 if train_cfg.calibration == "mixed" else 1)
         raw[name] = (features, valid, batch.labels.repeat(len(copies), 1), batch.rate, pool_rows)
     normaliser = Normaliser.fit(torch.cat([raw[name][0][: raw[name][4]].flatten(0, 1) for name in ("train", "val")]))
     sets = {name: WindowSet(f, v, labels, length, pool_rows) for name, (f, v, labels, _, pool_rows) in raw.items()}
