@@ -41,6 +41,22 @@ from phase_rl.trainers.checkpointing import (
 log = logging.getLogger("phase_rl")
 
 
+def buffer_copy(
+    batch: LabelledBatch, starts: list[int], lengths: list[int]
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A copy of every trajectory as an online user's stream sees it when it begins at sample
+    ``starts[i]``: calibrated on the ``lengths[i]`` samples from there, nothing seen before the
+    buffer is full. Returns (calibrated positions, rotations, buffer lengths)."""
+    calibrated = torch.full_like(batch.positions, float("nan"))
+    rotations = []
+    for i, (start, samples) in enumerate(zip(starts, lengths)):
+        piece, rotation = calibrate(batch.positions[i : i + 1, start:], samples)
+        piece[:, : samples - 1] = float("nan")
+        calibrated[i : i + 1, start:] = piece
+        rotations.append(rotation)
+    return calibrated, torch.cat(rotations), torch.tensor(lengths)
+
+
 def calibrated_copies(
     batch: LabelledBatch, mode: str, buffer_samples: list[int], seed: int
 ) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]]:
@@ -51,14 +67,8 @@ def calibrated_copies(
     copies = [(*calibrate(batch.positions, None), None)]
     if mode == "mixed":
         rng = random.Random(seed)
-        rows, lengths = [], []
-        for i in range(batch.positions.shape[0]):
-            samples = rng.choice(buffer_samples)
-            calibrated, rotation = calibrate(batch.positions[i : i + 1], samples)
-            calibrated[:, : samples - 1] = float("nan")
-            rows.append((calibrated, rotation))
-            lengths.append(samples)
-        copies.append((torch.cat([c for c, _ in rows]), torch.cat([r for _, r in rows]), torch.tensor(lengths)))
+        lengths = [rng.choice(buffer_samples) for _ in range(batch.positions.shape[0])]
+        copies.append(buffer_copy(batch, [0] * len(lengths), lengths))
     elif mode != "trajectory":
         raise ValueError(f"trainer.supervised.calibration must be 'trajectory' or 'mixed', got {mode!r}")
     return copies
@@ -74,17 +84,11 @@ def stream_start_copies(
     rng = random.Random(seed + 1)
     result = []
     for _ in range(copies):
-        calibrated = torch.full_like(batch.positions, float("nan"))
-        rotations, lengths = [], []
+        starts, lengths = [], []
         for i in range(batch.positions.shape[0]):
-            samples = rng.choice(buffer_samples)
-            start = rng.randrange(max(0, int(batch.lengths[i]) - span - samples) + 1)
-            piece, rotation = calibrate(batch.positions[i : i + 1, start:], samples)
-            piece[:, : samples - 1] = float("nan")
-            calibrated[i : i + 1, start:] = piece
-            rotations.append(rotation)
-            lengths.append(samples)
-        result.append((calibrated, torch.cat(rotations), torch.tensor(lengths)))
+            lengths.append(rng.choice(buffer_samples))
+            starts.append(rng.randrange(max(0, int(batch.lengths[i]) - span - lengths[-1]) + 1))
+        result.append(buffer_copy(batch, starts, lengths))
     return result
 
 
