@@ -49,6 +49,10 @@ def run_stages(cfg: DictConfig, run_dir: Path) -> Run:
     stages = [resolve_stage(name) for name in cfg.stages]
     OmegaConf.to_object(cfg.model)  # the schemas' own checks, before anything is written
     OmegaConf.to_object(cfg.trainer)
+    if "estimator" in cfg.stages and cfg.trainer.supervised.init_checkpoint is not None:
+        from phase_rl.trainers.supervised import fine_tuning_parent
+
+        fine_tuning_parent(cfg)  # the checkpoint to fine-tune exists and fits the model
     run = Run(dir=run_dir)
     if cfg.resume:  # the training stages continue from their states (phase_rl.trainers.checkpointing)
         from phase_rl.trainers.checkpointing import check_resumable

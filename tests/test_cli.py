@@ -57,9 +57,13 @@ def test_unknown_stage_is_refused_before_work(tmp_path):
 @pytest.mark.parametrize("override, key", [("model.features.scale=bogus", "model.features.scale"),
                                            ("model.features.handover_s=0", "model.features.handover_s"),
                                            ("trainer.supervised.stream_start_share=1.5",
-                                            "trainer.supervised.stream_start_share")])
+                                            "trainer.supervised.stream_start_share"),
+                                           ("trainer.supervised.init_checkpoint=missing.pt",
+                                            "trainer.supervised.init_checkpoint"),
+                                           ("trainer.supervised.init_checkpoint=shipped model.hidden_size=64",
+                                            "trainer.supervised.init_checkpoint")])
 def test_bad_config_value_is_refused_before_anything_is_written(tmp_path, override, key):
-    result = run("phase_rl.train", "+experiment=ci_smoke", override, f"hydra.run.dir={tmp_path}")
+    result = run("phase_rl.train", "+experiment=ci_smoke", *override.split(), f"hydra.run.dir={tmp_path}")
     assert result.returncode == 2
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"error: {key}:"), result.stderr

@@ -6,6 +6,7 @@ import torch
 from phase_rl.data.windows import LabelledBatch, stream_start_indices, window_indices
 from phase_rl.data.trajectory import Trajectory
 from phase_rl.estimator import calibrate
+from phase_rl.modules.estimator import TrainedEstimator
 from phase_rl.trainers.supervised import WindowSet, stream_start_copies
 
 
@@ -61,3 +62,27 @@ def test_stream_start_copies_begin_anywhere_calibrated_on_their_own_buffer(make_
     assert len(starts) > 1  # random places, not the recording's start
     np.testing.assert_array_equal(copies[0][0].isnan().numpy(),
                                   stream_start_copies(batch, [20, 50], 2, 300, 0)[0][0].isnan().numpy())  # seeded
+
+
+def fine_tune(tmp_path, *overrides):
+    from phase_rl.train import run_stages
+    from tests.test_cli import compose_config
+
+    cfg = compose_config("+experiment=ci_smoke", "stages=[estimator]", "progress=false",
+                         "trainer.supervised.init_checkpoint=shipped", *overrides)
+    run_stages(cfg, tmp_path)
+    return TrainedEstimator.load(tmp_path / "checkpoints" / "estimator.pt")
+
+
+def test_fine_tuning_starts_from_the_checkpoint_and_keeps_its_normaliser(tmp_path):
+    shipped = TrainedEstimator.load()
+    unchanged = fine_tune(tmp_path / "lr0", "trainer.supervised.lr=0")  # Adam with lr 0: the start itself
+    for name, weight in shipped.network.state_dict().items():
+        torch.testing.assert_close(unchanged.network.state_dict()[name], weight, rtol=0, atol=0)
+    assert unchanged.info["fine_tuned_from"] == "shipped" and unchanged.info["parent"] == shipped.info
+
+    tuned = fine_tune(tmp_path / "lr", "trainer.supervised.lr=0.001")
+    for key, bound in shipped.normaliser.state_dict().items():  # not refitted on the new data
+        assert torch.equal(tuned.normaliser.state_dict()[key], bound)
+    moved = [not torch.equal(tuned.network.state_dict()[n], w) for n, w in shipped.network.state_dict().items()]
+    assert all(moved)  # every weight was trained from there

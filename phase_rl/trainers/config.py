@@ -30,6 +30,9 @@ class SupervisedConfig:
     log_every: int = 200
     save_every: int = 500  # optimiser steps between training states (also one at each epoch end); 0: never
     checkpoint: str | None = None  # where to also copy the best checkpoint (e.g. the shipped one)
+    # fine-tuning: start from this estimator checkpoint ("shipped": the package's) instead of
+    # random weights, keeping its normaliser; its model config must be the run's
+    init_checkpoint: str | None = None
 
     def __post_init__(self) -> None:
         if self.calibration not in ("trajectory", "mixed"):

@@ -24,7 +24,8 @@ from tqdm import tqdm
 from phase_rl.data.dataset import load_dataset, split_dataset
 from phase_rl.data.windows import LabelledBatch, gather_windows, stream_start_indices, window_indices
 from phase_rl.estimator import calibrate, trajectory_features
-from phase_rl.modules.estimator import TrainedEstimator, estimator_config_from
+from phase_rl.errors import CheckpointError, PhaseRLError
+from phase_rl.modules.estimator import SHIPPED_CHECKPOINT, TrainedEstimator, estimator_config_from
 from phase_rl.run import Run
 from phase_rl.signal.features import Normaliser
 from phase_rl.trainers.checkpointing import (
@@ -165,6 +166,47 @@ def build_window_sets(cfg: DictConfig) -> tuple[dict[str, WindowSet], Normaliser
     return sets, normaliser, raw["train"][3]
 
 
+def fine_tuning_parent(cfg: DictConfig) -> TrainedEstimator | None:
+    """The checkpoint of ``trainer.supervised.init_checkpoint`` ("shipped": the package's) that
+    training starts from, checked against the run's model before any data is prepared; None
+    trains from fresh weights. A fine-tuned network keeps its parent's normaliser: it must see
+    its inputs scaled as it learned them."""
+    source = cfg.trainer.supervised.init_checkpoint
+    if source is None:
+        return None
+    path = SHIPPED_CHECKPOINT if source == "shipped" else Path(source)
+    try:
+        parent = TrainedEstimator.load(path)
+    except CheckpointError as error:
+        raise PhaseRLError(f"trainer.supervised.init_checkpoint: {error}") from None
+    ours, theirs = flat_fields(asdict(estimator_config_from(cfg.model))), flat_fields(asdict(parent.config))
+    differences = [f"model.{key}={ours[key]} (its {theirs[key]})" for key in ours if ours[key] != theirs[key]]
+    if differences:
+        raise PhaseRLError(f"trainer.supervised.init_checkpoint: {path} was trained with another model: "
+                           + ", ".join(differences))
+    return parent.train()
+
+
+def flat_fields(config: dict, prefix: str = "") -> dict:
+    """``{"features": {"scale": ...}}`` as ``{"features.scale": ...}``."""
+    flat = {}
+    for key, value in config.items():
+        if isinstance(value, dict):
+            flat.update(flat_fields(value, f"{prefix}{key}."))
+        else:
+            flat[f"{prefix}{key}"] = value
+    return flat
+
+
+def validation_loss(estimator: TrainedEstimator, windows: WindowSet, rows: torch.Tensor) -> float:
+    """The mean loss over the validation rows, in eval mode (no dropout)."""
+    estimator.eval()
+    with torch.no_grad():
+        total = sum(window_loss(estimator, *windows.batch(chunk, estimator)).item() * len(chunk)
+                    for chunk in rows.split(4096))
+    return total / len(rows)
+
+
 def make_scheduler(optimiser: torch.optim.Optimizer, schedule: str, total_steps: int):
     """The learning-rate schedule: constant (the paper) or cosine-annealed over the run."""
     if schedule == "cosine":
@@ -229,10 +271,15 @@ def train_estimator(cfg: DictConfig, run: Run) -> None:
     train_cfg = cfg.trainer.supervised
     torch.manual_seed(cfg.seed)
     start = time.perf_counter()
+    parent = fine_tuning_parent(cfg)
     sets, normaliser, rate = build_window_sets(cfg)
     log.info("windows: %d train, %d val (%.1f s to prepare)", len(sets["train"]), len(sets["val"]), time.perf_counter() - start)
 
-    estimator = TrainedEstimator(estimator_config_from(cfg.model), normaliser, rate)
+    if parent is not None and parent.rate != rate:
+        raise PhaseRLError(f"trainer.supervised.init_checkpoint: its network runs at {parent.rate:g} Hz, "
+                           f"the data at {rate:g} Hz")
+    estimator = parent if parent is not None else TrainedEstimator(estimator_config_from(cfg.model), normaliser, rate)
+    origin = {"fine_tuned_from": train_cfg.init_checkpoint, "parent": parent.info} if parent is not None else {}
     optimiser = torch.optim.Adam(estimator.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
     logger = get_logger(train_cfg.logger, logger_name=str(run.path("logs")), experiment_name="estimator")
     generator = torch.Generator().manual_seed(cfg.seed)
@@ -250,6 +297,8 @@ def train_estimator(cfg: DictConfig, run: Run) -> None:
         progress = restore_estimator_state(state_path, cfg, estimator, optimiser, scheduler, logger, generator)
         resumed_from = progress.step
         log.info("resumed from %s: epoch %d, step %d", state_path, progress.epoch + 1, progress.step)
+    if parent is not None and progress.epoch == 0:
+        log.info("epoch 0 (%s): val loss %.5f", train_cfg.init_checkpoint, validation_loss(estimator, sets["val"], val_rows))
     for epoch in range(progress.epoch, train_cfg.epochs):
         estimator.train()
         if progress.order is None:
@@ -273,19 +322,15 @@ def train_estimator(cfg: DictConfig, run: Run) -> None:
             mid_epoch = progress.step_in_epoch < steps_per_epoch  # (the epoch end saves anyway)
             if train_cfg.save_every and progress.step % train_cfg.save_every == 0 and mid_epoch:
                 save(progress)
-        estimator.eval()
-        with torch.no_grad():
-            val_loss = sum(
-                window_loss(estimator, *sets["val"].batch(rows, estimator)).item() * len(rows)
-                for rows in val_rows.split(4096)
-            ) / len(val_rows)
+        val_loss = validation_loss(estimator, sets["val"], val_rows)
         train_loss = progress.running / steps_per_epoch
         logger.log_scalar("val/loss", val_loss, step=progress.step)
         progress.history.append({"epoch": epoch + 1, "train_loss": train_loss, "val_loss": val_loss})
         log.info("epoch %d: train loss %.5f, val loss %.5f", epoch + 1, train_loss, val_loss)
         if val_loss < progress.best:
             progress.best = val_loss
-            estimator.save(checkpoint, epoch=epoch + 1, val_loss=val_loss, experiment=cfg.name, seed=cfg.seed)
+            estimator.save(checkpoint, epoch=epoch + 1, val_loss=val_loss, experiment=cfg.name, seed=cfg.seed,
+                           **origin)
         progress.epoch, progress.step_in_epoch, progress.order, progress.running = epoch + 1, 0, None, 0.0
         if train_cfg.save_every:
             save(progress)  # after the best checkpoint: a resumed run never misses it
