@@ -396,3 +396,21 @@ def test_sinusoidal_groups_move_near_sinusoidally_and_regularly(small):
         assert np.abs(regular.extra["harmonics"]).sum() <= scale * np.abs(plain.extra["harmonics"]).sum() * 1.3 + 1e-3
         tempo = lambda t: np.diff(t.extra["latent_phase"])  # noqa: E731 (phase increments per sample)
         assert np.std(tempo(regular)) < 0.5 * np.std(tempo(plain))
+
+
+def test_synthetic_xl_extends_synthetic_large():
+    """data=synthetic_xl adds groups to data=synthetic_large and changes nothing else: with
+    the property above, its groups 1-24, split and test set are those of synthetic_large."""
+    from omegaconf import OmegaConf
+
+    from tests.test_cli import compose_config
+
+    large = OmegaConf.to_container(compose_config("data=synthetic_large").data)
+    xl = OmegaConf.to_container(compose_config("data=synthetic_xl").data)
+    assert xl["synthetic"].pop("groups") > large["synthetic"].pop("groups")
+    regular, regular_before = set(xl["synthetic"].pop("sinusoidal_groups")), set(large["synthetic"].pop("sinusoidal_groups"))
+    assert regular_before < regular and min(regular - regular_before) > 24
+    assert xl["synthetic"] == large["synthetic"]
+    assert xl["split"].pop("test_groups") == large["split"].pop("test_groups")
+    assert set(large["split"].pop("train_groups")) < set(xl["split"].pop("train_groups"))
+    assert xl == large
