@@ -4,10 +4,11 @@
 # is still groups 4-6), then evaluate it online. The shipped checkpoint
 # (phase_rl/checkpoints/estimator.pt) is the fifth session's 10-epoch run of this experiment,
 # trained with the centre hand-over of that session (an envelope midrange, since replaced by
-# the whole-cycle mean) and served with today's (docs/decisions.md). A 20-epoch run
+# the whole-cycle mean) and served with today's (docs/decisions.md), then fine-tuned on 180
+# participants by +experiment=estimator_finetune (eighth session). A 20-epoch run
 # (trainer.supervised.epochs=20) fits the synthetic people better and a real recording worse,
 # and is not shipped (docs/results.md). Run today, this experiment gives validation 0.0640 and
-# test 0.0730 (the shipped network: 0.0651 / 0.0706). Adding
+# test 0.0730 (its shipped run: 0.0651 / 0.0706). Adding
 # trainer.supervised.stream_start_share=0.2 trainer.supervised.stream_start_copies=3 trains
 # on the starts of streams: better after a short buffer and in the closed loop, not on the
 # test set or the real recording (docs/decisions.md).
