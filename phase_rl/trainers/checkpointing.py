@@ -96,7 +96,7 @@ def config_sections(cfg: DictConfig, sections: list[str]) -> dict[str, Any]:
     return values
 
 
-def _first_difference(saved: Any, current: Any, key: str) -> tuple[str, Any, Any] | None:
+def first_difference(saved: Any, current: Any, key: str) -> tuple[str, Any, Any] | None:
     """(dotted key, saved value, current value) of the first difference, or None."""
     if isinstance(saved, dict) and isinstance(current, dict):
         missing = object()
@@ -107,7 +107,7 @@ def _first_difference(saved: Any, current: Any, key: str) -> tuple[str, Any, Any
             was, now = saved.get(name, missing), current.get(name, missing)
             if was is missing or now is missing:
                 return sub, None if was is missing else was, None if now is missing else now
-            found = _first_difference(was, now, sub)
+            found = first_difference(was, now, sub)
             if found:
                 return found
         return None
@@ -117,7 +117,7 @@ def _first_difference(saved: Any, current: Any, key: str) -> tuple[str, Any, Any
 def check_config(path: Path, saved: dict[str, Any], cfg: DictConfig) -> None:
     """Refuse to resume a state trained with another config: CheckpointError naming the first
     differing key (``saved`` is the :func:`config_sections` of the state)."""
-    found = _first_difference(saved, config_sections(cfg, list(saved)), "")
+    found = first_difference(saved, config_sections(cfg, list(saved)), "")
     if found is not None:
         key, was, now = found
         raise CheckpointError(f"{path}: saved with {key}={was!r}, the current config has {key}={now!r}; "

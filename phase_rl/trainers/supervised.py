@@ -32,6 +32,7 @@ from phase_rl.trainers.checkpointing import (
     capture_rng,
     check_config,
     config_sections,
+    first_difference,
     load_training_state,
     restore_logger,
     restore_rng,
@@ -179,23 +180,12 @@ def fine_tuning_parent(cfg: DictConfig) -> TrainedEstimator | None:
         parent = TrainedEstimator.load(path)
     except CheckpointError as error:
         raise PhaseRLError(f"trainer.supervised.init_checkpoint: {error}") from None
-    ours, theirs = flat_fields(asdict(estimator_config_from(cfg.model))), flat_fields(asdict(parent.config))
-    differences = [f"model.{key}={ours[key]} (its {theirs[key]})" for key in ours if ours[key] != theirs[key]]
-    if differences:
-        raise PhaseRLError(f"trainer.supervised.init_checkpoint: {path} was trained with another model: "
-                           + ", ".join(differences))
+    found = first_difference(asdict(parent.config), asdict(estimator_config_from(cfg.model)), "model")
+    if found is not None:
+        key, was, now = found
+        raise PhaseRLError(f"trainer.supervised.init_checkpoint: {path} was trained with {key}={was!r}, "
+                           f"this run has {key}={now!r}")
     return parent.train()
-
-
-def flat_fields(config: dict, prefix: str = "") -> dict:
-    """``{"features": {"scale": ...}}`` as ``{"features.scale": ...}``."""
-    flat = {}
-    for key, value in config.items():
-        if isinstance(value, dict):
-            flat.update(flat_fields(value, f"{prefix}{key}."))
-        else:
-            flat[f"{prefix}{key}"] = value
-    return flat
 
 
 def validation_loss(estimator: TrainedEstimator, windows: WindowSet, rows: torch.Tensor) -> float:
