@@ -287,7 +287,7 @@ def train_estimator(cfg: DictConfig, run: Run) -> None:
         progress = restore_estimator_state(state_path, cfg, estimator, optimiser, scheduler, logger, generator)
         resumed_from = progress.step
         log.info("resumed from %s: epoch %d, step %d", state_path, progress.epoch + 1, progress.step)
-    if parent is not None and progress.epoch == 0:
+    if parent is not None and progress.step == 0:  # (a resumed run has moved on from the parent)
         log.info("epoch 0 (%s): val loss %.5f", train_cfg.init_checkpoint, validation_loss(estimator, sets["val"], val_rows))
     for epoch in range(progress.epoch, train_cfg.epochs):
         estimator.train()
