@@ -17,6 +17,7 @@ from hypothesis import strategies as st
 from phase_rl.signal.calibration import Calibration, masked_mean_cov, principal_direction, rotation_onto_x
 from phase_rl.signal.circular import circular_error, order_parameter, per_trajectory_error, set_summary, wrap
 from phase_rl.signal import features as features_module
+from phase_rl.errors import PhaseRLError
 from phase_rl.signal.features import FeatureConfig, FeatureState, feature_step, features_offline, running_centre
 from phase_rl.signal.labels import phase_labels
 
@@ -486,6 +487,49 @@ class TestFeatures:
         # right after the long gap no half cycle from before it is left (one may start right there)
         _, _, after_long = centres(long[:461])
         assert after_long.last_half[3] == 0 and after_long.half[3] <= 1
+
+    def test_whole_cycle_centre_follows_a_drifting_centre_closer_than_the_running_mean(self):
+        t = torch.arange(4000, dtype=torch.float64) / RATE
+        drift = torch.stack([0.03 * torch.sin(2 * math.pi * t / 40), 0.01 * t / 40, torch.zeros_like(t)], -1)
+        positions = calibrated_sine(4000) + drift  # a centre drifting by 3 cm over 40 s
+        true_centre = calibrated_sine(4000).mean(0) + drift
+
+        def centre_error(config):
+            state, errors = FeatureState.initial((), config, torch.float64), []
+            for step in range(len(positions)):
+                _, _, state = feature_step(state, positions[step], RATE, config)
+                errors.append(float((running_centre(state, RATE, config) - true_centre[step]).norm()))
+            return sum(errors[1000:]) / len(errors[1000:])  # after 10 s
+
+        running, whole = (centre_error(FeatureConfig(handover_s=h, whole_cycle_centre=w))
+                          for h, w in ((20.0, False), (None, True)))
+        # a whole-trajectory calibration: the hand-over never acts, the whole-cycle centre does
+        assert whole < 0.5 * running
+        with pytest.raises(PhaseRLError, match="model.features.handover_s"):
+            FeatureConfig(handover_s=20.0, whole_cycle_centre=True)
+
+    def test_period_scaled_time_constant_steadies_a_slow_movers_amplitude_only(self):
+        t = torch.arange(6000, dtype=torch.float64) / RATE
+        slow = 0.1 * torch.stack([torch.cos(2 * math.pi * 0.1 * t), 0.2 * torch.sin(2 * math.pi * 0.1 * t),
+                                  torch.zeros_like(t)], -1)  # 0.1 Hz: 3 s are 0.3 of a cycle
+
+        def amplitudes(positions, config):
+            state, out = FeatureState.initial((), config, torch.float64), []
+            for step in range(len(positions)):
+                _, _, state = feature_step(state, positions[step], RATE, config)
+                out.append(float(torch.sqrt(2 * state.mean_square)))
+            return torch.tensor(out[3000:])  # after 30 s
+
+        fixed, scaled = (amplitudes(slow, FeatureConfig(cycles_per_time_constant=c)) for c in (None, 1.5))
+        # the stroke's amplitude is 0.1 m (0.102 with the minor axis); 3 s follow the stroke
+        assert float(fixed.max() - fixed.min()) > 0.02
+        assert float(scaled.max() - scaled.min()) < 0.3 * float(fixed.max() - fixed.min())
+        # a mover faster than 1 / (1.5 x 3 s) keeps the fixed time constant's features
+        fast = calibrated_sine(1500)
+        same = [features_offline(fast, RATE, FeatureConfig(cycles_per_time_constant=c))[0] for c in (None, 1.5)]
+        torch.testing.assert_close(same[1], same[0], equal_nan=True)
+        with pytest.raises(PhaseRLError, match="cycles_per_time_constant"):
+            FeatureConfig(cycles_per_time_constant=0.0)
 
     def test_skipping_the_whole_cycle_after_the_hand_over_changes_no_feature(self, monkeypatch):
         config = FeatureConfig(handover_s=4.0)  # evidence passes 400 samples two thirds through

@@ -1,5 +1,7 @@
 """The sequences the estimator is trained on: uniform windows and the starts of streams."""
 
+from dataclasses import asdict
+
 import numpy as np
 import torch
 
@@ -86,3 +88,16 @@ def test_fine_tuning_starts_from_the_checkpoint_and_keeps_its_normaliser(tmp_pat
         assert torch.equal(tuned.normaliser.state_dict()[key], bound)
     moved = [not torch.equal(tuned.network.state_dict()[n], w) for n, w in shipped.network.state_dict().items()]
     assert all(moved)  # every weight was trained from there
+
+
+def test_fine_tuning_may_change_the_features_and_saves_the_runs(tmp_path):
+    """The network's shape must be the parent's; its features are the run's, in training and in
+    the checkpoint it is served with."""
+    shipped = TrainedEstimator.load()
+    tuned = fine_tune(tmp_path, "trainer.supervised.lr=0.001", "model.features.whole_cycle_centre=true",
+                      "model.features.handover_s=null", "model.features.cycles_per_time_constant=1.5")
+    assert shipped.config.features.whole_cycle_centre is False
+    assert tuned.config.features.whole_cycle_centre is True and tuned.config.features.handover_s is None
+    assert tuned.config.features.cycles_per_time_constant == 1.5
+    assert {k: v for k, v in asdict(tuned.config).items() if k != "features"} == \
+        {k: v for k, v in asdict(shipped.config).items() if k != "features"}

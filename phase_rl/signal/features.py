@@ -34,6 +34,12 @@ Two scalings (``FeatureConfig.scale``):
   (:func:`running_centre`) is, once a whole cycle has been seen, the mean over the last
   whole cycle, which is the centre of any periodic stroke, symmetric or not; it hands over
   to the running mean linearly as the evidence grows to ``handover_s`` seconds.
+
+  With ``whole_cycle_centre`` the features are taken around the mean over the last whole
+  cycle for good, after any buffer or none (the running mean only until a cycle has been
+  seen). The running mean lags a drifting centre by two time constants (6 s); the last whole
+  cycle by about three quarters of a period, and it is the centre of the stroke, symmetric
+  or not (docs/decisions.md).
 """
 
 from __future__ import annotations
@@ -65,12 +71,23 @@ class FeatureConfig:
     # None: the running mean from the start, as a checkpoint saved before it existed was trained
     # (docs/decisions.md)
     handover_s: float | None = None
+    # the mean over the last whole cycle, once one has been seen, after any buffer (handover_s: null)
+    whole_cycle_centre: bool = False
+    # with a value, the time constant is at least this many periods of the running frequency, so
+    # that a slow mover's statistics average whole cycles; None: time_constant_s for everyone
+    cycles_per_time_constant: float | None = None
 
     def __post_init__(self) -> None:
         if self.scale not in SCALES:
             raise PhaseRLError(f"model.features.scale: must be one of {SCALES}, got {self.scale!r}")
         if self.handover_s is not None and not self.handover_s > 0:
             raise PhaseRLError(f"model.features.handover_s: must be > 0 s or null, got {self.handover_s!r}")
+        if self.whole_cycle_centre and self.handover_s is not None:
+            raise PhaseRLError("model.features.handover_s: must be null with whole_cycle_centre (the whole-cycle "
+                               f"centre is then used for good), got {self.handover_s!r}")
+        if self.cycles_per_time_constant is not None and not self.cycles_per_time_constant > 0:
+            raise PhaseRLError("model.features.cycles_per_time_constant: must be > 0 or null, "
+                               f"got {self.cycles_per_time_constant!r}")
 
 
 @dataclass
@@ -87,7 +104,8 @@ class FeatureState:
     mean_square: torch.Tensor  # [...] running mean squared distance to the centre
     velocity_square: torch.Tensor  # [...] running mean squared velocity
     evidence: torch.Tensor  # [...] samples the running statistics stand for (buffer + seen since)
-    # the whole-cycle centre (all kept at 0 while handover_s is None); floats, not bools, for export
+    # the whole-cycle centre (all kept at 0 while neither handover_s nor whole_cycle_centre is set);
+    # floats, not bools, for export
     half: torch.Tensor  # [..., 4] sum of the positions since the last crossing, and their number
     last_half: torch.Tensor  # [..., 4] the same over the half cycle before (number 0: none)
     cycle: torch.Tensor  # [..., 4] mean over the last whole cycle (two half cycles), and 1 once there is one
@@ -176,8 +194,10 @@ def running_centre(state: FeatureState, rate: float, config: FeatureConfig) -> t
     is off by ~0.2 amplitudes for seconds. The mean over a whole cycle is the centre of any
     periodic stroke, so once a cycle has been seen the centre starts there and hands over to
     the running mean linearly as the evidence grows to ``handover_s`` (none after a longer
-    buffer or a whole-trajectory calibration).
+    buffer or a whole-trajectory calibration). With ``whole_cycle_centre`` it stays there.
     """
+    if config.whole_cycle_centre:
+        return state.centre2 + state.cycle[..., 3:] * (state.cycle[..., :3] - state.centre2)
     if config.handover_s is None:
         return state.centre2
     handover = (1.0 - state.evidence.unsqueeze(-1) / (config.handover_s * rate)).clamp(min=0.0) * state.cycle[..., 3:]
@@ -189,9 +209,11 @@ CYCLE_GAP_S = 0.25  # a longer gap discards the half cycles being timed
 
 
 def _in_handover(state: FeatureState, rate: float, config: FeatureConfig) -> bool:
-    """Whether any entry may still need the whole-cycle centre. Once every entry's evidence
+    """Whether any entry may still need the whole-cycle centre (always, with ``whole_cycle_centre``). Once every entry's evidence
     is past the hand-over its weight is 0 for good, and the eager step skips its ~35
     operations; a traced or compiled step keeps them (no data-dependent branch)."""
+    if config.whole_cycle_centre:
+        return True
     if config.handover_s is None:
         return False
     if torch.jit.is_tracing() or torch.compiler.is_compiling() or torch.onnx.is_in_onnx_export():
@@ -234,6 +256,20 @@ def _whole_cycle(state: FeatureState, position: torch.Tensor, seen: torch.Tensor
     )
 
 
+def smoothing_weight(state: FeatureState, rate: float, config: FeatureConfig) -> float | torch.Tensor:
+    """The exponential averages' weight of a new sample, ``1 - exp(-1 / (tau rate))``.
+
+    ``tau`` is ``time_constant_s``; with ``cycles_per_time_constant`` set it is at least that
+    many periods of the running frequency (``[...]``, from the running RMS of velocity and
+    position): 3 s are 0.3 of a cycle at 0.1 Hz, where the amplitudes would follow the stroke.
+    """
+    if config.cycles_per_time_constant is None:
+        return 1.0 - math.exp(-1.0 / (config.time_constant_s * rate))
+    period = 2 * math.pi * torch.sqrt(state.mean_square / state.velocity_square.clamp(min=1e-12))
+    tau = (config.cycles_per_time_constant * period).clamp(min=config.time_constant_s)
+    return 1.0 - torch.exp(-1.0 / (tau * rate))
+
+
 def feature_step(
     state: FeatureState, position: torch.Tensor, rate: float, config: FeatureConfig
 ) -> tuple[torch.Tensor, torch.Tensor, FeatureState]:
@@ -267,11 +303,12 @@ def feature_step(
         features = torch.cat([position, velocity], -1)
     else:
         evidence = state.evidence + seen.to(position.dtype)
-        exponential = 1.0 - math.exp(-1.0 / (config.time_constant_s * rate))
-        alpha = evidence.reciprocal().clamp(min=exponential)
+        exponential = torch.as_tensor(smoothing_weight(state, rate, config), dtype=evidence.dtype,
+                                      device=evidence.device)
+        alpha = torch.maximum(evidence.reciprocal(), exponential)
         # the second stage averages the first with linearly growing weights (2 / evidence) while
         # evidence is short, so the early, poor first-stage centres fade quickly
-        alpha2 = (2 * evidence.reciprocal()).clamp(min=exponential, max=1.0)
+        alpha2 = torch.maximum(2 * evidence.reciprocal(), exponential).clamp(max=1.0)
         seen_w = (alpha * seen.to(position.dtype)).unsqueeze(-1)
         valid_w = alpha * valid.to(position.dtype)
         safe = torch.where(seen.unsqueeze(-1), position, state.centre)

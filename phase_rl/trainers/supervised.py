@@ -167,11 +167,21 @@ def build_window_sets(cfg: DictConfig) -> tuple[dict[str, WindowSet], Normaliser
     return sets, normaliser, raw["train"][3]
 
 
+# what a fine-tuned network must share with its parent; its features (model.features) may
+# change: learning to read new features is what the fine-tuning is for
+NETWORK_KEYS = ("window", "hidden_size", "num_layers", "dropout", "streaming")
+
+
+def network_of(config) -> dict:
+    """The entries of an estimator config that make the network what it is."""
+    return {key: value for key, value in asdict(config).items() if key in NETWORK_KEYS}
+
+
 def fine_tuning_parent(cfg: DictConfig) -> TrainedEstimator | None:
     """The checkpoint of ``trainer.supervised.init_checkpoint`` ("shipped": the package's) that
     training starts from, checked against the run's model before any data is prepared; None
     trains from fresh weights. A fine-tuned network keeps its parent's normaliser: it must see
-    its inputs scaled as it learned them."""
+    its inputs scaled as it learned them. Its features are the run's (``model.features``)."""
     source = cfg.trainer.supervised.init_checkpoint
     if source is None:
         return None
@@ -180,11 +190,12 @@ def fine_tuning_parent(cfg: DictConfig) -> TrainedEstimator | None:
         parent = TrainedEstimator.load(path)
     except CheckpointError as error:
         raise PhaseRLError(f"trainer.supervised.init_checkpoint: {error}") from None
-    found = first_difference(asdict(parent.config), asdict(estimator_config_from(cfg.model)), "model")
+    found = first_difference(network_of(parent.config), network_of(estimator_config_from(cfg.model)), "model")
     if found is not None:
         key, was, now = found
         raise PhaseRLError(f"trainer.supervised.init_checkpoint: {path} was trained with {key}={was!r}, "
                            f"this run has {key}={now!r}")
+    parent.config = estimator_config_from(cfg.model)  # the run's features and dropout from now on
     return parent.train()
 
 
