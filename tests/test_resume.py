@@ -244,3 +244,20 @@ def test_config_check_names_the_first_differing_key(tmp_path):
         check_config(tmp_path / "s.pt", saved, composed())
     with pytest.raises(CheckpointError, match=r"saved with seed=0.*seed=1"):
         check_config(tmp_path / "s.pt", saved, composed("trainer.dqn.gamma=0.95", "seed=1"))
+
+
+def test_an_option_added_after_the_state_was_saved_resumes_where_it_is_off(tmp_path):
+    from omegaconf import OmegaConf
+
+    from phase_rl.trainers.checkpointing import ABSENT, check_config, first_difference
+
+    saved = {"model": {"features": {"scale": "adaptive"}}}
+    off = {"model": {"features": {"scale": "adaptive", "whole_cycle_centre": False, "cycles_per_time_constant": None}}}
+    assert first_difference(saved, off, "") is None  # what the code did before the option existed
+    on = {"model": {"features": {"scale": "adaptive", "whole_cycle_centre": True}}}
+    assert first_difference(saved, on, "") == ("model.features.whole_cycle_centre", ABSENT, True)
+    assert first_difference(on, saved, "") == ("model.features.whole_cycle_centre", True, ABSENT)
+    check_config(tmp_path / "s.pt", saved, OmegaConf.create(off))
+    with pytest.raises(CheckpointError, match=r"s\.pt: saved with model\.features\.whole_cycle_centre=\(absent\), "
+                                              r"the current config has model\.features\.whole_cycle_centre=True;"):
+        check_config(tmp_path / "s.pt", saved, OmegaConf.create(on))

@@ -96,8 +96,16 @@ def config_sections(cfg: DictConfig, sections: list[str]) -> dict[str, Any]:
     return values
 
 
+ABSENT = "(absent)"  # how a key one side does not have is reported
+OFF = (None, False)  # the value a config option added later takes to do what the code did before it
+
+
 def first_difference(saved: Any, current: Any, key: str) -> tuple[str, Any, Any] | None:
-    """(dotted key, saved value, current value) of the first difference, or None."""
+    """(dotted key, saved value, current value) of the first difference, or None.
+
+    A key the saved side lacks is no difference where the current value is off (None or
+    False): options are added off, so such a state was made by what the option's off does.
+    """
     if isinstance(saved, dict) and isinstance(current, dict):
         missing = object()
         for name in sorted(set(saved) | set(current), key=str):
@@ -105,13 +113,20 @@ def first_difference(saved: Any, current: Any, key: str) -> tuple[str, Any, Any]
             if sub in RESUMABLE_CHANGES:
                 continue
             was, now = saved.get(name, missing), current.get(name, missing)
+            if was is missing and any(now is off for off in OFF):
+                continue
             if was is missing or now is missing:
-                return sub, None if was is missing else was, None if now is missing else now
+                return sub, ABSENT if was is missing else was, ABSENT if now is missing else now
             found = first_difference(was, now, sub)
             if found:
                 return found
         return None
     return None if saved == current else (key, saved, current)
+
+
+def shown(value: Any) -> str:
+    """A config value as an error message shows it (an absent key as ``(absent)``)."""
+    return value if value is ABSENT else repr(value)
 
 
 def check_config(path: Path, saved: dict[str, Any], cfg: DictConfig) -> None:
@@ -120,7 +135,7 @@ def check_config(path: Path, saved: dict[str, Any], cfg: DictConfig) -> None:
     found = first_difference(saved, config_sections(cfg, list(saved)), "")
     if found is not None:
         key, was, now = found
-        raise CheckpointError(f"{path}: saved with {key}={was!r}, the current config has {key}={now!r}; "
+        raise CheckpointError(f"{path}: saved with {key}={shown(was)}, the current config has {key}={shown(now)}; "
                               f"resume with the interrupted run's config")
 
 

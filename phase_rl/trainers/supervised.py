@@ -37,6 +37,7 @@ from phase_rl.trainers.checkpointing import (
     restore_logger,
     restore_rng,
     save_training_state,
+    shown,
     training_state_path,
 )
 
@@ -193,8 +194,8 @@ def fine_tuning_parent(cfg: DictConfig) -> TrainedEstimator | None:
     found = first_difference(network_of(parent.config), network_of(estimator_config_from(cfg.model)), "model")
     if found is not None:
         key, was, now = found
-        raise PhaseRLError(f"trainer.supervised.init_checkpoint: {path} was trained with {key}={was!r}, "
-                           f"this run has {key}={now!r}")
+        raise PhaseRLError(f"trainer.supervised.init_checkpoint: {path} was trained with {key}={shown(was)}, "
+                           f"this run has {key}={shown(now)}")
     parent.config = estimator_config_from(cfg.model)  # the run's features and dropout from now on
     return parent.train()
 
