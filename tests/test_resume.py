@@ -252,7 +252,7 @@ def test_an_option_added_after_the_state_was_saved_resumes_where_it_is_off(tmp_p
     from phase_rl.trainers.checkpointing import ABSENT, check_config, first_difference
 
     saved = {"model": {"features": {"scale": "adaptive"}}}
-    off = {"model": {"features": {"scale": "adaptive", "whole_cycle_centre": False, "cycles_per_time_constant": None}}}
+    off = {"model": {"features": {"scale": "adaptive", "whole_cycle_centre": False, "handover_s": None}}}
     assert first_difference(saved, off, "") is None  # what the code did before the option existed
     on = {"model": {"features": {"scale": "adaptive", "whole_cycle_centre": True}}}
     assert first_difference(saved, on, "") == ("model.features.whole_cycle_centre", ABSENT, True)

@@ -508,29 +508,6 @@ class TestFeatures:
         with pytest.raises(PhaseRLError, match="model.features.handover_s"):
             FeatureConfig(handover_s=20.0, whole_cycle_centre=True)
 
-    def test_period_scaled_time_constant_steadies_a_slow_movers_amplitude_only(self):
-        t = torch.arange(6000, dtype=torch.float64) / RATE
-        slow = 0.1 * torch.stack([torch.cos(2 * math.pi * 0.1 * t), 0.2 * torch.sin(2 * math.pi * 0.1 * t),
-                                  torch.zeros_like(t)], -1)  # 0.1 Hz: 3 s are 0.3 of a cycle
-
-        def amplitudes(positions, config):
-            state, out = FeatureState.initial((), config, torch.float64), []
-            for step in range(len(positions)):
-                _, _, state = feature_step(state, positions[step], RATE, config)
-                out.append(float(torch.sqrt(2 * state.mean_square)))
-            return torch.tensor(out[3000:])  # after 30 s
-
-        fixed, scaled = (amplitudes(slow, FeatureConfig(cycles_per_time_constant=c)) for c in (None, 1.5))
-        # the stroke's amplitude is 0.1 m (0.102 with the minor axis); 3 s follow the stroke
-        assert float(fixed.max() - fixed.min()) > 0.02
-        assert float(scaled.max() - scaled.min()) < 0.3 * float(fixed.max() - fixed.min())
-        # a mover faster than 1 / (1.5 x 3 s) keeps the fixed time constant's features
-        fast = calibrated_sine(1500)
-        same = [features_offline(fast, RATE, FeatureConfig(cycles_per_time_constant=c))[0] for c in (None, 1.5)]
-        torch.testing.assert_close(same[1], same[0], equal_nan=True)
-        with pytest.raises(PhaseRLError, match="cycles_per_time_constant"):
-            FeatureConfig(cycles_per_time_constant=0.0)
-
     def test_skipping_the_whole_cycle_after_the_hand_over_changes_no_feature(self, monkeypatch):
         config = FeatureConfig(handover_s=4.0)  # evidence passes 400 samples two thirds through
         offset = calibrated_sine(600) - calibrated_sine(600)[:3].mean(0)

@@ -95,9 +95,8 @@ def test_fine_tuning_may_change_the_features_and_saves_the_runs(tmp_path):
     the checkpoint it is served with."""
     shipped = TrainedEstimator.load()
     tuned = fine_tune(tmp_path, "trainer.supervised.lr=0.001", "model.features.whole_cycle_centre=true",
-                      "model.features.handover_s=null", "model.features.cycles_per_time_constant=1.5")
+                      "model.features.handover_s=null")
     assert shipped.config.features.whole_cycle_centre is False
     assert tuned.config.features.whole_cycle_centre is True and tuned.config.features.handover_s is None
-    assert tuned.config.features.cycles_per_time_constant == 1.5
     assert {k: v for k, v in asdict(tuned.config).items() if k != "features"} == \
         {k: v for k, v in asdict(shipped.config).items() if k != "features"}

@@ -73,9 +73,6 @@ class FeatureConfig:
     handover_s: float | None = None
     # the mean over the last whole cycle, once one has been seen, after any buffer (handover_s: null)
     whole_cycle_centre: bool = False
-    # with a value, the time constant is at least this many periods of the running frequency, so
-    # that a slow mover's statistics average whole cycles; None: time_constant_s for everyone
-    cycles_per_time_constant: float | None = None
 
     def __post_init__(self) -> None:
         if self.scale not in SCALES:
@@ -85,9 +82,6 @@ class FeatureConfig:
         if self.whole_cycle_centre and self.handover_s is not None:
             raise PhaseRLError("model.features.handover_s: must be null with whole_cycle_centre (the whole-cycle "
                                f"centre is then used for good), got {self.handover_s!r}")
-        if self.cycles_per_time_constant is not None and not self.cycles_per_time_constant > 0:
-            raise PhaseRLError("model.features.cycles_per_time_constant: must be > 0 or null, "
-                               f"got {self.cycles_per_time_constant!r}")
 
 
 @dataclass
@@ -209,9 +203,10 @@ CYCLE_GAP_S = 0.25  # a longer gap discards the half cycles being timed
 
 
 def _in_handover(state: FeatureState, rate: float, config: FeatureConfig) -> bool:
-    """Whether any entry may still need the whole-cycle centre (always, with ``whole_cycle_centre``). Once every entry's evidence
-    is past the hand-over its weight is 0 for good, and the eager step skips its ~35
-    operations; a traced or compiled step keeps them (no data-dependent branch)."""
+    """Whether any entry may still need the whole-cycle centre (always, with ``whole_cycle_centre``).
+    Once every entry's evidence is past the hand-over its weight is 0 for good, and the eager
+    step skips its ~35 operations; a traced or compiled step keeps them (no data-dependent
+    branch)."""
     if config.whole_cycle_centre:
         return True
     if config.handover_s is None:
@@ -256,20 +251,6 @@ def _whole_cycle(state: FeatureState, position: torch.Tensor, seen: torch.Tensor
     )
 
 
-def smoothing_weight(state: FeatureState, rate: float, config: FeatureConfig) -> float | torch.Tensor:
-    """The exponential averages' weight of a new sample, ``1 - exp(-1 / (tau rate))``.
-
-    ``tau`` is ``time_constant_s``; with ``cycles_per_time_constant`` set it is at least that
-    many periods of the running frequency (``[...]``, from the running RMS of velocity and
-    position): 3 s are 0.3 of a cycle at 0.1 Hz, where the amplitudes would follow the stroke.
-    """
-    if config.cycles_per_time_constant is None:
-        return 1.0 - math.exp(-1.0 / (config.time_constant_s * rate))
-    period = 2 * math.pi * torch.sqrt(state.mean_square / state.velocity_square.clamp(min=1e-12))
-    tau = (config.cycles_per_time_constant * period).clamp(min=config.time_constant_s)
-    return 1.0 - torch.exp(-1.0 / (tau * rate))
-
-
 def feature_step(
     state: FeatureState, position: torch.Tensor, rate: float, config: FeatureConfig
 ) -> tuple[torch.Tensor, torch.Tensor, FeatureState]:
@@ -303,12 +284,11 @@ def feature_step(
         features = torch.cat([position, velocity], -1)
     else:
         evidence = state.evidence + seen.to(position.dtype)
-        exponential = torch.as_tensor(smoothing_weight(state, rate, config), dtype=evidence.dtype,
-                                      device=evidence.device)
-        alpha = torch.maximum(evidence.reciprocal(), exponential)
+        exponential = 1.0 - math.exp(-1.0 / (config.time_constant_s * rate))
+        alpha = evidence.reciprocal().clamp(min=exponential)
         # the second stage averages the first with linearly growing weights (2 / evidence) while
         # evidence is short, so the early, poor first-stage centres fade quickly
-        alpha2 = torch.maximum(2 * evidence.reciprocal(), exponential).clamp(max=1.0)
+        alpha2 = (2 * evidence.reciprocal()).clamp(min=exponential, max=1.0)
         seen_w = (alpha * seen.to(position.dtype)).unsqueeze(-1)
         valid_w = alpha * valid.to(position.dtype)
         safe = torch.where(seen.unsqueeze(-1), position, state.centre)
