@@ -95,6 +95,14 @@ def test_checkpoint_round_trip_and_errors(tmp_path, make_oscillation):
     torch.save({**payload, "config": {**payload["config"], "hidden_size": 32}}, tmp_path / "shape.pt")
     with pytest.raises(CheckpointError, match="do not fit"):
         TrainedEstimator.load(tmp_path / "shape.pt")
+    # a checkpoint of a version with a feature option this one does not have, or a bad value
+    features = payload["config"]["features"]
+    for name, value, message in (("newer", {**features, "future_option": 1.0}, r"newer\.pt: saved with "
+                                  r"model\.features\.future_option, which this version"),
+                                 ("bad", {**features, "scale": "log"}, r"bad\.pt: model\.features\.scale")):
+        torch.save({**payload, "config": {**payload["config"], "features": value}}, tmp_path / f"{name}.pt")
+        with pytest.raises(CheckpointError, match=message):
+            TrainedEstimator.load(tmp_path / f"{name}.pt")
 
 
 def test_checkpoint_from_before_the_hand_over_keeps_its_features(tmp_path, make_oscillation):

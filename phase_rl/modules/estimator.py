@@ -7,7 +7,7 @@ mode the same LSTM carries its state from sample to sample instead of re-reading
 
 from __future__ import annotations
 
-from dataclasses import asdict
+from dataclasses import asdict, fields
 from pathlib import Path
 
 import torch
@@ -15,7 +15,7 @@ from omegaconf import OmegaConf
 from tensordict.nn import TensorDictModule
 from torch import nn
 
-from phase_rl.errors import CheckpointError
+from phase_rl.errors import CheckpointError, PhaseRLError
 from phase_rl.modules.config import EstimatorConfig
 from phase_rl.run import atomic_write, load_saved
 from phase_rl.signal.features import FEATURE_DIM, FeatureConfig, Normaliser
@@ -114,10 +114,7 @@ class TrainedEstimator(nn.Module):
         path = Path(path) if path is not None else SHIPPED_CHECKPOINT
         payload = load_saved(path, "estimator checkpoint", "kind", CHECKPOINT_KIND, CHECKPOINT_VERSION,
                              map_location=device, weights_only=False)
-        raw = dict(payload["config"])
-        # checkpoints saved before the centre's hand-over was added were trained without it
-        raw["features"] = FeatureConfig(**{"handover_s": None, **raw["features"]})
-        config = EstimatorConfig(**raw)
+        config = _config_of(path, payload["config"])
         estimator = cls(config, Normaliser.from_state_dict(payload["normaliser"]), payload["rate"])
         try:
             estimator.network.load_state_dict(payload["state_dict"])
@@ -126,6 +123,23 @@ class TrainedEstimator(nn.Module):
             raise CheckpointError(f"{path}: weights do not fit the network of its config: {first}") from None
         estimator.info = payload.get("info", {})
         return estimator.to(device).eval()
+
+
+def _config_of(path: Path, saved: dict) -> EstimatorConfig:
+    """The estimator config a checkpoint was saved with; CheckpointError naming the file and the
+    key where it is not one this version of phase_rl knows."""
+    raw = dict(saved)
+    # checkpoints saved before the centre's hand-over was added were trained without it
+    features = {"handover_s": None, **raw.pop("features", {})}
+    for where, values, schema in (("model", raw, EstimatorConfig), ("model.features", features, FeatureConfig)):
+        unknown = sorted(set(values) - {f.name for f in fields(schema)})
+        if unknown:
+            raise CheckpointError(f"{path}: saved with {where}.{unknown[0]}, which this version of phase_rl "
+                                  "does not have (a checkpoint of another version)")
+    try:
+        return EstimatorConfig(**raw, features=FeatureConfig(**features))
+    except PhaseRLError as error:
+        raise CheckpointError(f"{path}: {error}") from None
 
 
 def estimator_config_from(cfg_model) -> EstimatorConfig:
