@@ -22,6 +22,7 @@ import argparse
 
 import torch
 from hydra import compose, initialize_config_dir
+from omegaconf import DictConfig
 
 import phase_rl.config  # noqa: F401 (registers the config schema)
 from phase_rl.data.dataset import load_dataset, split_dataset
@@ -43,7 +44,8 @@ NUISANCES = {
 SETS = ("val", "test")
 
 
-def batches(overrides: list[str]) -> tuple[dict[str, LabelledBatch], dict]:
+def batches(overrides: list[str]) -> tuple[dict[str, LabelledBatch], DictConfig]:
+    """The validation and test sets of ``data=synthetic`` with ``overrides``, and how they are scored."""
     with initialize_config_dir(CONF_DIR, version_base="1.3"):
         cfg = compose("config", overrides=["+experiment=estimator_eval", "data=synthetic", *overrides])
     splits = split_dataset(load_dataset(cfg.data), cfg.data.split)
@@ -57,26 +59,27 @@ def main() -> None:
     torch.set_num_threads(1)
     estimator = TrainedEstimator.load(args.checkpoint)
     print("| nuisance removed | validation | test |\n| --- | --- | --- |")
-    phases, masks, twins = {}, {}, {}
+    original, drift_free = {}, {}  # per set: (batch, phases, mask) of the original; the drift-free batch
     for nuisance, overrides in NUISANCES.items():
         sets, evaluation = batches(overrides)
-        twins[nuisance] = sets
         errors = []
         for name, batch in sets.items():
             calibrated, frame = calibrate(batch.positions, None)
-            phases[nuisance, name], _ = stream_phases(estimator, calibrated, frame)
-            masks[nuisance, name] = batch.scoring_mask(evaluation.score_from_s, evaluation.score_edge_s)
-            errors.append(score(phases[nuisance, name], batch, masks[nuisance, name])[0]["mean"])
+            phases, _ = stream_phases(estimator, calibrated, frame)
+            mask = batch.scoring_mask(evaluation.score_from_s, evaluation.score_edge_s)
+            errors.append(score(phases, batch, mask)[0]["mean"])
+            if not overrides:
+                original[name] = batch, phases, mask
+        if nuisance == "centre drift":
+            drift_free = sets
         print(f"| {nuisance} | {errors[0]:.4f} | {errors[1]:.4f} |", flush=True)
     seen, labels = [], []
     for name in SETS:
-        drifting, still = twins["none removed"][name], twins["centre drift"][name]
-        mask = masks["none removed", name]
-        seen.append(score(phases["none removed", name], still, mask)[0]["mean"])
-        labels.append(float(circular_error(drifting.labels, still.labels)[mask].mean()))
+        batch, phases, mask = original[name]
+        seen.append(score(phases, drift_free[name], mask)[0]["mean"])
+        labels.append(float(circular_error(batch.labels, drift_free[name].labels)[mask].mean()))
     print(f"| drifting input, drift-free labels | {seen[0]:.4f} | {seen[1]:.4f} |")
     print(f"| labels of the drifting vs the drift-free twin (per sample) | {labels[0]:.4f} | {labels[1]:.4f} |")
-
 
 if __name__ == "__main__":
     main()

@@ -191,11 +191,12 @@ def running_centre(state: FeatureState, rate: float, config: FeatureConfig) -> t
     buffer or a whole-trajectory calibration). With ``whole_cycle_centre`` it stays there.
     """
     if config.whole_cycle_centre:
-        return state.centre2 + state.cycle[..., 3:] * (state.cycle[..., :3] - state.centre2)
-    if config.handover_s is None:
+        weight = state.cycle[..., 3:]
+    elif config.handover_s is None:
         return state.centre2
-    handover = (1.0 - state.evidence.unsqueeze(-1) / (config.handover_s * rate)).clamp(min=0.0) * state.cycle[..., 3:]
-    return state.centre2 + handover * (state.cycle[..., :3] - state.centre2)
+    else:
+        weight = (1.0 - state.evidence.unsqueeze(-1) / (config.handover_s * rate)).clamp(min=0.0) * state.cycle[..., 3:]
+    return state.centre2 + weight * (state.cycle[..., :3] - state.centre2)
 
 
 CYCLE_LEVEL = 0.3  # half cycles are timed between crossings of +-0.3 amplitudes around the centre
