@@ -1,7 +1,5 @@
 """The sequences the estimator is trained on: uniform windows and the starts of streams."""
 
-from dataclasses import asdict
-
 import numpy as np
 import torch
 
@@ -9,7 +7,7 @@ from phase_rl.data.windows import LabelledBatch, stream_start_indices, window_in
 from phase_rl.data.trajectory import Trajectory
 from phase_rl.estimator import calibrate
 from phase_rl.modules.estimator import TrainedEstimator
-from phase_rl.trainers.supervised import WindowSet, stream_start_copies
+from phase_rl.trainers.supervised import WindowSet, network_of, stream_start_copies
 
 
 def batch_of(make_oscillation, n=3, seconds=12.0):
@@ -98,5 +96,4 @@ def test_fine_tuning_may_change_the_features_and_saves_the_runs(tmp_path):
                       "model.features.handover_s=null")
     assert shipped.config.features.whole_cycle_centre is False
     assert tuned.config.features.whole_cycle_centre is True and tuned.config.features.handover_s is None
-    assert {k: v for k, v in asdict(tuned.config).items() if k != "features"} == \
-        {k: v for k, v in asdict(shipped.config).items() if k != "features"}
+    assert network_of(tuned.config) == network_of(shipped.config)

@@ -168,14 +168,10 @@ def build_window_sets(cfg: DictConfig) -> tuple[dict[str, WindowSet], Normaliser
     return sets, normaliser, raw["train"][3]
 
 
-# what a fine-tuned network must share with its parent; its features (model.features) may
-# change: learning to read new features is what the fine-tuning is for
-NETWORK_KEYS = ("window", "hidden_size", "num_layers", "dropout", "streaming")
-
-
 def network_of(config) -> dict:
-    """The entries of an estimator config that make the network what it is."""
-    return {key: value for key, value in asdict(config).items() if key in NETWORK_KEYS}
+    """What a fine-tuned network must share with its parent: its config but the features, which
+    may change (learning to read new features is what the fine-tuning is for)."""
+    return {key: value for key, value in asdict(config).items() if key != "features"}
 
 
 def fine_tuning_parent(cfg: DictConfig) -> TrainedEstimator | None:
@@ -191,12 +187,13 @@ def fine_tuning_parent(cfg: DictConfig) -> TrainedEstimator | None:
         parent = TrainedEstimator.load(path)
     except CheckpointError as error:
         raise PhaseRLError(f"trainer.supervised.init_checkpoint: {error}") from None
-    found = first_difference(network_of(parent.config), network_of(estimator_config_from(cfg.model)), "model")
+    config = estimator_config_from(cfg.model)
+    found = first_difference(network_of(parent.config), network_of(config), "model")
     if found is not None:
         key, was, now = found
         raise PhaseRLError(f"trainer.supervised.init_checkpoint: {path} was trained with {key}={shown(was)}, "
                            f"this run has {key}={shown(now)}")
-    parent.config = estimator_config_from(cfg.model)  # the run's features and dropout from now on
+    parent.config = config  # the run's features from now on
     return parent.train()
 
 
