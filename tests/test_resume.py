@@ -261,3 +261,8 @@ def test_an_option_added_after_the_state_was_saved_resumes_where_it_is_off(tmp_p
     with pytest.raises(CheckpointError, match=r"s\.pt: saved with model\.features\.whole_cycle_centre=\(absent\), "
                                               r"the current config has model\.features\.whole_cycle_centre=True;"):
         check_config(tmp_path / "s.pt", saved, OmegaConf.create(on))
+    # an option added with another value for what the code did before it (the paper's MSE)
+    before_loss = {"trainer.supervised": {"lr": 0.001}}
+    assert first_difference(before_loss, {"trainer.supervised": {"lr": 0.001, "loss": "mse"}}, "") is None
+    assert first_difference(before_loss, {"trainer.supervised": {"lr": 0.001, "loss": "chord"}}, "") == (
+        "trainer.supervised.loss", ABSENT, "chord")

@@ -1,4 +1,4 @@
-"""The sequences the estimator is trained on: uniform windows and the starts of streams."""
+"""What the estimator is trained on and with: uniform windows, the starts of streams, the loss."""
 
 import numpy as np
 import torch
@@ -7,7 +7,8 @@ from phase_rl.data.windows import LabelledBatch, stream_start_indices, window_in
 from phase_rl.data.trajectory import Trajectory
 from phase_rl.estimator import calibrate
 from phase_rl.modules.estimator import TrainedEstimator
-from phase_rl.trainers.supervised import WindowSet, network_of, stream_start_copies
+from phase_rl.signal.circular import circular_error
+from phase_rl.trainers.supervised import WindowSet, network_of, phase_loss, stream_start_copies
 
 
 def batch_of(make_oscillation, n=3, seconds=12.0):
@@ -97,3 +98,32 @@ def test_fine_tuning_may_change_the_features_and_saves_the_runs(tmp_path):
     assert shipped.config.features.whole_cycle_centre is False
     assert tuned.config.features.whole_cycle_centre is True and tuned.config.features.handover_s is None
     assert network_of(tuned.config) == network_of(shipped.config)
+
+
+def constant_fit(angles: torch.Tensor, kind: str) -> torch.Tensor:
+    """The constant (sin, cos) output that minimises ``phase_loss`` over labels at ``angles``."""
+    target = torch.stack([torch.sin(angles), torch.cos(angles)], -1)
+    output = torch.tensor([0.0, 1.0], requires_grad=True)
+    optimiser = torch.optim.Adam([output], lr=0.01)
+    for _ in range(2000):
+        optimiser.zero_grad()
+        phase_loss(output.expand_as(target), target, kind).backward()
+        optimiser.step()
+    return torch.atan2(*output.detach())
+
+
+def test_chord_loss_is_the_circular_distance_and_fits_the_median_label():
+    """On the unit circle the chord loss is 2|sin(d/2)| (|d| for small errors); fitted to labels
+    with a skewed spread, as at a turning point, it lands on their median, and so scores a lower
+    mean absolute circular error than the MSE's mean."""
+    errors = torch.tensor([0.01, 0.3, 1.0, 3.0])
+    target = torch.stack([torch.zeros(4), torch.ones(4)], -1)
+    output = torch.stack([torch.sin(errors), torch.cos(errors)], -1)
+    for d, one in zip(errors, output):
+        torch.testing.assert_close(phase_loss(one[None], target[:1], "chord"), 2 * torch.sin(d / 2), atol=1e-4, rtol=0)
+
+    angles = torch.cat([torch.zeros(60), torch.full((40,), 1.2)])  # median 0, mean ~0.47
+    chord, mse = constant_fit(angles, "chord"), constant_fit(angles, "mse")
+    assert abs(chord) < 0.05 and mse > 0.4
+    score = lambda fit: circular_error(fit.expand_as(angles), angles).mean()
+    assert score(chord) < 0.9 * score(mse)  # 0.48 against 0.57

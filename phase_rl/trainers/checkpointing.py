@@ -98,13 +98,16 @@ def config_sections(cfg: DictConfig, sections: list[str]) -> dict[str, Any]:
 
 ABSENT = "(absent)"  # how a key one side does not have is reported
 OFF = (None, False)  # the value a config option added later takes to do what the code did before it
+# options added later whose value for what the code did before them is not off
+ADDED_NOT_OFF = {"trainer.supervised.loss": "mse"}
 
 
 def first_difference(saved: Any, current: Any, key: str) -> tuple[str, Any, Any] | None:
     """(dotted key, saved value, current value) of the first difference, or None.
 
     A key the saved side lacks is no difference where the current value is off (None or
-    False): options are added off, so such a state was made by what the option's off does.
+    False; or its ``ADDED_NOT_OFF`` value): options are added off, so such a state was made
+    by what the option's off does.
     """
     if isinstance(saved, dict) and isinstance(current, dict):
         missing = object()
@@ -113,7 +116,7 @@ def first_difference(saved: Any, current: Any, key: str) -> tuple[str, Any, Any]
             if sub in RESUMABLE_CHANGES:
                 continue
             was, now = saved.get(name, missing), current.get(name, missing)
-            if was is missing and any(now is off for off in OFF):
+            if was is missing and (any(now is off for off in OFF) or ADDED_NOT_OFF.get(sub, missing) == now):
                 continue
             if was is missing or now is missing:
                 return sub, ABSENT if was is missing else was, ABSENT if now is missing else now

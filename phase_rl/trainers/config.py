@@ -9,9 +9,10 @@ from phase_rl.errors import PhaseRLError
 
 @dataclass
 class SupervisedConfig:
-    """Supervised training of the estimator: MSE on (sin, cos), Adam (paper: 10 epochs, batch 32)."""
+    """Supervised training of the estimator: a loss on (sin, cos), Adam (paper: MSE, 10 epochs, batch 32)."""
 
     epochs: int = 10
+    loss: str = "mse"  # on (sin, cos): "mse" (paper) or "chord" (their distance: L1 on the circle)
     batch_size: int = 32
     lr: float = 1e-3
     lr_schedule: str = "constant"  # "constant" (paper) or "cosine" (annealed to 0 over the run)
@@ -35,6 +36,8 @@ class SupervisedConfig:
     init_checkpoint: str | None = None
 
     def __post_init__(self) -> None:
+        if self.loss not in ("mse", "chord"):
+            raise PhaseRLError(f"trainer.supervised.loss: must be 'mse' or 'chord', got {self.loss!r}")
         if self.calibration not in ("trajectory", "mixed"):
             raise PhaseRLError(f"trainer.supervised.calibration: must be 'trajectory' or 'mixed', got {self.calibration!r}")
         if not 0.0 <= self.stream_start_share < 1.0:

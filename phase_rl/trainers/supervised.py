@@ -1,7 +1,7 @@
 """Supervised training of the LSTM phase estimator (stage ``estimator``).
 
-MSE between the network's (sin, cos) and those of the offline PCA + Hilbert label, Adam,
-the best epoch on the validation loss kept. Features come from the one feature step
+MSE (the paper; or the chord, ``trainer.supervised.loss``) between the network's (sin, cos)
+and those of the offline PCA + Hilbert label, Adam, the best epoch on the validation loss kept. Features come from the one feature step
 (:func:`phase_rl.estimator.trajectory_features`) and are normalised by the checkpoint's
 own normaliser, fitted on train + val only.
 """
@@ -135,13 +135,30 @@ class WindowSet:
         return windows, target
 
 
-def window_loss(estimator: TrainedEstimator, windows: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """MSE on (sin, cos); in streaming mode over a sequence, after ``w`` samples of warm-up."""
+# the chord loss's smoothing (in units of the unit circle): its gradient is defined at zero error
+CHORD_EPS = 1e-3
+
+
+def phase_loss(output: torch.Tensor, target: torch.Tensor, kind: str) -> torch.Tensor:
+    """The loss between the network's (sin, cos) and the label's, over the last dimension.
+
+    ``mse`` (the paper): their mean squared difference, whose minimiser is the mean of the
+    label's (sin, cos). ``chord``: the mean distance between them, |Δθ| for small errors and
+    2 at π; an L1 loss on the circle, whose minimiser is a circular median, the estimate
+    that minimises the mean absolute circular error the evaluation scores.
+    """
+    if kind == "chord":
+        return torch.sqrt((output - target).square().sum(-1) + CHORD_EPS**2).mean()
+    return torch.nn.functional.mse_loss(output, target)
+
+
+def window_loss(estimator: TrainedEstimator, windows: torch.Tensor, target: torch.Tensor, kind: str) -> torch.Tensor:
+    """The phase loss; in streaming mode over a sequence, after ``w`` samples of warm-up."""
     if estimator.config.streaming:
         output, _ = estimator.network(windows)
         warmup = estimator.config.window
-        return torch.nn.functional.mse_loss(output[:, warmup:], target[:, warmup:])
-    return torch.nn.functional.mse_loss(estimator.network.window_output(windows), target)
+        return phase_loss(output[:, warmup:], target[:, warmup:], kind)
+    return phase_loss(estimator.network.window_output(windows), target, kind)
 
 
 def build_window_sets(cfg: DictConfig) -> tuple[dict[str, WindowSet], Normaliser, float]:
@@ -197,11 +214,11 @@ def fine_tuning_parent(cfg: DictConfig) -> TrainedEstimator | None:
     return parent.train()
 
 
-def validation_loss(estimator: TrainedEstimator, windows: WindowSet, rows: torch.Tensor) -> float:
+def validation_loss(estimator: TrainedEstimator, windows: WindowSet, rows: torch.Tensor, kind: str) -> float:
     """The mean loss over the validation rows, in eval mode (no dropout)."""
     estimator.eval()
     with torch.no_grad():
-        total = sum(window_loss(estimator, *windows.batch(chunk, estimator)).item() * len(chunk)
+        total = sum(window_loss(estimator, *windows.batch(chunk, estimator), kind).item() * len(chunk)
                     for chunk in rows.split(4096))
     return total / len(rows)
 
@@ -297,7 +314,7 @@ def train_estimator(cfg: DictConfig, run: Run) -> None:
         resumed_from = progress.step
         log.info("resumed from %s: epoch %d, step %d", state_path, progress.epoch + 1, progress.step)
     if parent is not None and progress.step == 0:  # (a resumed run has moved on from the parent)
-        log.info("epoch 0 (%s): val loss %.5f", train_cfg.init_checkpoint, validation_loss(estimator, sets["val"], val_rows))
+        log.info("epoch 0 (%s): val loss %.5f", train_cfg.init_checkpoint, validation_loss(estimator, sets["val"], val_rows, train_cfg.loss))
     for epoch in range(progress.epoch, train_cfg.epochs):
         estimator.train()
         if progress.order is None:
@@ -307,7 +324,7 @@ def train_estimator(cfg: DictConfig, run: Run) -> None:
         bar = tqdm(batches, desc=f"epoch {epoch + 1}/{train_cfg.epochs}", disable=not cfg.progress,
                    initial=progress.step_in_epoch, total=steps_per_epoch)
         for rows in bar:
-            loss = window_loss(estimator, *sets["train"].batch(rows, estimator))
+            loss = window_loss(estimator, *sets["train"].batch(rows, estimator), train_cfg.loss)
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()
@@ -321,7 +338,7 @@ def train_estimator(cfg: DictConfig, run: Run) -> None:
             mid_epoch = progress.step_in_epoch < steps_per_epoch  # (the epoch end saves anyway)
             if train_cfg.save_every and progress.step % train_cfg.save_every == 0 and mid_epoch:
                 save(progress)
-        val_loss = validation_loss(estimator, sets["val"], val_rows)
+        val_loss = validation_loss(estimator, sets["val"], val_rows, train_cfg.loss)
         train_loss = progress.running / steps_per_epoch
         logger.log_scalar("val/loss", val_loss, step=progress.step)
         progress.history.append({"epoch": epoch + 1, "train_loss": train_loss, "val_loss": val_loss})
