@@ -2,13 +2,17 @@
 # Fine-tune an estimator on the synthetic protocol extended to 180 training participants
 # (data/synthetic_xl.yaml; test is still groups 4-6), then evaluate it online: the weights
 # and the normaliser of trainer.supervised.init_checkpoint (default: the shipped one) are
-# trained on for 3 epochs at a quarter of the learning rate of +experiment=estimator.
-# The shipped checkpoint (phase_rl/checkpoints/estimator.pt) is this experiment run in the
-# eighth session on the checkpoint shipped before it (commit a101556; docs/decisions.md,
-# "More participants: fine-tuned on 180"). To reproduce it:
-#   git show a101556:phase_rl/checkpoints/estimator.pt > parent.pt
-#   python -m phase_rl.train +experiment=estimator_finetune threads=1 \
-#       trainer.supervised.init_checkpoint=parent.pt
+# trained on for 3 epochs at a quarter of the learning rate of +experiment=estimator, with
+# the chord loss (docs/decisions.md, "The chord loss").
+# The shipped checkpoint (phase_rl/checkpoints/estimator.pt) is three rounds of this
+# experiment run in the tenth session, each on the one before, from the checkpoint shipped
+# before (commit f2f9253, itself this experiment with the MSE run in the eighth session on
+# commit a101556's; docs/decisions.md, "More participants" and "The chord loss"). To
+# reproduce it:
+#   mkdir -p round0/checkpoints
+#   git show f2f9253:phase_rl/checkpoints/estimator.pt > round0/checkpoints/estimator.pt
+#   for k in 1 2 3; do python -m phase_rl.train +experiment=estimator_finetune threads=1 \
+#       hydra.run.dir=round$k trainer.supervised.init_checkpoint=round$((k-1))/checkpoints/estimator.pt; done
 name: estimator_finetune
 stages: [estimator, estimator_eval]
 defaults:
@@ -17,6 +21,7 @@ trainer:
   supervised:
     init_checkpoint: shipped
     epochs: 3
+    loss: chord
     batch_size: 32
     windows_per_epoch: 32000
     lr: 0.0005
