@@ -1,9 +1,9 @@
 """Supervised training of the LSTM phase estimator (stage ``estimator``).
 
 MSE (the paper; or the chord, ``trainer.supervised.loss``) between the network's (sin, cos)
-and those of the offline PCA + Hilbert label, Adam, the best epoch on the validation loss kept. Features come from the one feature step
-(:func:`phase_rl.estimator.trajectory_features`) and are normalised by the checkpoint's
-own normaliser, fitted on train + val only.
+and those of the offline PCA + Hilbert label, Adam, the best epoch on the validation loss
+kept. Features come from the one feature step (:func:`phase_rl.estimator.trajectory_features`)
+and are normalised by the checkpoint's own normaliser, fitted on train + val only.
 """
 
 from __future__ import annotations
@@ -314,7 +314,8 @@ def train_estimator(cfg: DictConfig, run: Run) -> None:
         resumed_from = progress.step
         log.info("resumed from %s: epoch %d, step %d", state_path, progress.epoch + 1, progress.step)
     if parent is not None and progress.step == 0:  # (a resumed run has moved on from the parent)
-        log.info("epoch 0 (%s): val loss %.5f", train_cfg.init_checkpoint, validation_loss(estimator, sets["val"], val_rows, train_cfg.loss))
+        log.info("epoch 0 (%s): val loss %.5f", train_cfg.init_checkpoint,
+                 validation_loss(estimator, sets["val"], val_rows, train_cfg.loss))
     for epoch in range(progress.epoch, train_cfg.epochs):
         estimator.train()
         if progress.order is None:
