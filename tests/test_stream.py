@@ -24,6 +24,10 @@ SAMPLES = 100  # calibration.samples: warm-up 110 of the recording's 600 samples
 ATOL = 2e-5  # stdin phases are written with 6 decimals; float32 sums differ a little between
 # 3 markers in one batch (the stream) and one at a time (estimate): another BLAS kernel order
 # (measured up to 1.0e-5 rad, ~40 float32 ulps of a phase near pi)
+TEXT_ATOL = 1e-6  # the same batch: only the 6 decimals of the text differ
+STILL = "SHO1"  # moves 3 mm peak to peak: its phase is the network's reading of a wobble at the
+# noise level, where the recurrence amplifies those float32 differences (the tenth session's
+# estimator: to 0.024 rad by the end of the recording; the eighth's: 5e-6)
 
 
 def stream_cli(*args, stdin=None, timeout=120):
@@ -48,6 +52,17 @@ def expected(online, positions):
     """What `estimate` gives on one marker: phases and valid flags [T]."""
     phases = online.estimate(positions, rate=100.0)
     return phases, online.measured.copy()
+
+
+def stepped(online, positions):
+    """What the API's ``step`` gives on the markers ``positions [T, n, 3]`` as one batch, the
+    stream's own computation: phases and valid flags [T, n]."""
+    online.reset(positions.shape[1])
+    phases, valid = [], []
+    for sample in positions:
+        phases.append(online.step(sample))
+        valid.append(np.asarray(online.measured).copy())
+    return np.stack(phases), np.stack(valid)
 
 
 def assert_same_phases(got, want, atol=ATOL):
@@ -84,10 +99,14 @@ def test_stdin_pipe_equals_estimate(recording, online):
     table = np.genfromtxt(out[1:], delimiter=",")
     assert table.shape == (600, 7)
     np.testing.assert_array_equal(table[:, 0], times)
+    batch_phases, batch_valid = stepped(online, np.stack([positions[m] for m in MARKERS], 1))
     for k, marker in enumerate(MARKERS):
+        assert_same_phases(table[:, 1 + 2 * k], batch_phases[:, k], atol=TEXT_ATOL)
         phases, valid = expected(online, positions[marker])
-        assert_same_phases(table[:, 1 + 2 * k], phases)
+        if marker != STILL:  # one marker at a time: equal to float32 kernel order
+            assert_same_phases(table[:, 1 + 2 * k], phases)
         np.testing.assert_array_equal(table[:, 2 + 2 * k].astype(bool), valid)
+        np.testing.assert_array_equal(batch_valid[:, k], valid)
     summary = result.stderr.strip().splitlines()
     assert len(summary) == 1 and summary[0].startswith("stream: 600 samples x 3 markers") and "end of input" in summary[0]
 
