@@ -4,14 +4,14 @@
 # and the normaliser of trainer.supervised.init_checkpoint (default: the shipped one) are
 # trained on for 3 epochs at a quarter of the learning rate of +experiment=estimator, with
 # the chord loss (docs/decisions.md, "The chord loss").
-# The shipped checkpoint (phase_rl/checkpoints/estimator.pt) is three rounds of this
-# experiment run in the tenth session, each on the one before, from the checkpoint shipped
-# before (commit f2f9253, itself this experiment with the MSE run in the eighth session on
-# commit a101556's; docs/decisions.md, "More participants" and "The chord loss"). To
-# reproduce it:
+# The shipped checkpoint (phase_rl/checkpoints/estimator.pt) is four rounds of this
+# experiment (three run in the tenth session, one in the eleventh), each on the one before,
+# from the checkpoint shipped before them (commit f2f9253, itself this experiment with the
+# MSE run in the eighth session on commit a101556's; docs/decisions.md, "More participants"
+# and "The chord loss"). To reproduce it:
 #   mkdir -p round0/checkpoints
 #   git show f2f9253:phase_rl/checkpoints/estimator.pt > round0/checkpoints/estimator.pt
-#   for k in 1 2 3; do python -m phase_rl.train +experiment=estimator_finetune threads=1 \
+#   for k in 1 2 3 4; do python -m phase_rl.train +experiment=estimator_finetune threads=1 \
 #       hydra.run.dir=round$k trainer.supervised.init_checkpoint=round$((k-1))/checkpoints/estimator.pt; done
 name: estimator_finetune
 stages: [estimator, estimator_eval]
