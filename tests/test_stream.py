@@ -26,8 +26,9 @@ ATOL = 2e-5  # stdin phases are written with 6 decimals; float32 sums differ a l
 # (measured up to 1.0e-5 rad, ~40 float32 ulps of a phase near pi)
 TEXT_ATOL = 1e-6  # the same batch: only the 6 decimals of the text differ
 STILL = "SHO1"  # moves 3 mm peak to peak: its phase is the network's reading of a wobble at the
-# noise level, where the recurrence amplifies those float32 differences (the tenth session's
-# estimator: to 0.024 rad by the end of the recording; the eighth's: 5e-6)
+# noise level, where the recurrence may amplify those float32 differences, by how much
+# depending on the weights (by the end of the recording: the tenth session's estimator 0.024
+# rad; the eighth's 5e-6, the eleventh's 6e-6)
 
 
 def stream_cli(*args, stdin=None, timeout=120):
