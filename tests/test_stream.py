@@ -24,11 +24,9 @@ SAMPLES = 100  # calibration.samples: warm-up 110 of the recording's 600 samples
 ATOL = 2e-5  # stdin phases are written with 6 decimals; float32 sums differ a little between
 # 3 markers in one batch (the stream) and one at a time (estimate): another BLAS kernel order
 # (measured up to 1.0e-5 rad, ~40 float32 ulps of a phase near pi)
+# (SHO1, which moves 3 mm peak to peak: 6e-6 with the shipped estimator; the
+# recurrence can amplify it on such a still marker, docs/streaming.md)
 TEXT_ATOL = 1e-6  # the same batch: only the 6 decimals of the text differ
-STILL = "SHO1"  # moves 3 mm peak to peak: its phase is the network's reading of a wobble at the
-# noise level, where the recurrence may amplify those float32 differences, by how much
-# depending on the weights (by the end of the recording: the tenth session's estimator 0.024
-# rad; the eighth's 5e-6, the eleventh's 6e-6)
 
 
 def stream_cli(*args, stdin=None, timeout=120):
@@ -104,8 +102,7 @@ def test_stdin_pipe_equals_estimate(recording, online):
     for k, marker in enumerate(MARKERS):
         assert_same_phases(table[:, 1 + 2 * k], batch_phases[:, k], atol=TEXT_ATOL)
         phases, valid = expected(online, positions[marker])
-        if marker != STILL:  # one marker at a time: equal to float32 kernel order
-            assert_same_phases(table[:, 1 + 2 * k], phases)
+        assert_same_phases(table[:, 1 + 2 * k], phases)  # one marker at a time: to float32 kernel order
         np.testing.assert_array_equal(table[:, 2 + 2 * k].astype(bool), valid)
         np.testing.assert_array_equal(batch_valid[:, k], valid)
     summary = result.stderr.strip().splitlines()
