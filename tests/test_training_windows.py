@@ -127,3 +127,67 @@ def test_chord_loss_is_the_circular_distance_and_fits_the_median_label():
     assert abs(chord) < 0.05 and mse > 0.4
     score = lambda fit: circular_error(fit.expand_as(angles), angles).mean()
     assert score(chord) < 0.9 * score(mse)  # 0.48 against 0.57
+
+
+def test_stream_start_copies_draw_from_their_own_buffer_lengths(monkeypatch):
+    from phase_rl.trainers import supervised
+    from tests.test_cli import compose_config
+
+    drawn = []
+
+    def recorded(*args, **kwargs):
+        drawn.append(stream_start_copies(*args, **kwargs))
+        return drawn[-1]
+
+    monkeypatch.setattr(supervised, "stream_start_copies", recorded)
+    common = ("+experiment=ci_smoke", "trainer.supervised.calibration=mixed", "trainer.supervised.stream_start_copies=2")
+    supervised.build_window_sets(compose_config(*common, "trainer.supervised.stream_start_buffer_samples=[7]"))
+    supervised.build_window_sets(compose_config(*common, "trainer.supervised.buffer_samples=[20,50]"))
+    own, default = ([int(n) for _, _, lengths in copies for n in lengths] for copies in drawn)
+    assert set(own) == {7}  # their own list, not buffer_samples
+    assert set(default) <= {20, 50} and len(default) == len(own)  # unset: buffer_samples
+
+
+def test_burn_in_starts_each_sequence_from_the_state_it_has_online():
+    from phase_rl.trainers.supervised import burn_in_state
+
+    estimator = TrainedEstimator.load()  # a streaming network, in eval mode
+    features = torch.randn(2, 80, 6, generator=torch.Generator().manual_seed(0))
+    valid = torch.ones(2, 80, dtype=torch.bool)
+    valid[1, 30] = False  # a gap: row 1's run of valid features begins again at 31
+    features[1, 30] = float("nan")
+    windows = WindowSet(features, valid, torch.zeros(2, 80), 20, burn_in=100)
+    wanted = [[0, 59], [1, 59], [1, 50]]  # sequences from samples 40, 40 and 31
+    rows = torch.tensor([windows._all.tolist().index(w) for w in wanted])
+    batch = windows.batch(rows, estimator)
+    assert batch.burn.tolist() == [40, 9, 0]  # all of the run before each, none after the gap
+
+    with torch.no_grad():
+        output, _ = estimator.network(batch.windows, burn_in_state(estimator.network, batch.prefix, batch.burn))
+        stream0, _ = estimator.network(estimator.normalise(features[:1, :60]))  # online, from the run's start
+        stream1, _ = estimator.network(estimator.normalise(features[1:, 31:60]))
+    torch.testing.assert_close(output[0], stream0[0, 40:])
+    torch.testing.assert_close(output[1], stream1[0, 9:])
+    torch.testing.assert_close(output[2], stream1[0, :20])  # a run's start: the zero state
+
+
+def test_burn_in_scores_the_outputs_an_online_stream_emits():
+    from phase_rl.trainers.supervised import TrainingBatch, window_loss
+
+    estimator = TrainedEstimator.load()
+    windows = torch.randn(2, 30, 6, generator=torch.Generator().manual_seed(1))
+    target = torch.nn.functional.normalize(torch.randn(2, 30, 2, generator=torch.Generator().manual_seed(2)), dim=-1)
+    prefix = torch.randn(2, 5, 6, generator=torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        plain = window_loss(estimator, TrainingBatch(windows, target), "chord")
+        unburnt = window_loss(estimator, TrainingBatch(windows, target, prefix, torch.tensor([0, 0])), "chord")
+        burnt = window_loss(estimator, TrainingBatch(windows, target, prefix, torch.tensor([5, 0])), "chord")
+        state = (torch.zeros(1, 1, 128), torch.zeros(1, 1, 128))
+        _, state = estimator.network(prefix[:1], state)
+        first, _ = estimator.network(windows[:1], state)
+        second, _ = estimator.network(windows[1:])
+    torch.testing.assert_close(unburnt, plain)  # no burn-in: the first w outputs of each are left out
+    # five samples before it: the first sequence is scored from its 6th output (run of 10), the other from its 11th
+    expected = torch.cat([phase_loss(first[0, 5:], target[0, 5:], "chord").expand(25),
+                          phase_loss(second[0, 10:], target[1, 10:], "chord").expand(20)]).mean()
+    torch.testing.assert_close(burnt, expected)

@@ -27,6 +27,13 @@ class SupervisedConfig:
     # a stream at a random sample (calibrated on the l samples from there); 0: uniform windows only
     stream_start_share: float = 0.0
     stream_start_copies: int = 0
+    # the buffer lengths the stream-start copies draw from (None: buffer_samples); short ones
+    # weight the hardest starts, the closed loop's l = 3 among them
+    stream_start_buffer_samples: list[int] | None = None
+    # streaming mode: each sequence first runs (without gradient) through up to this many
+    # valid features before it, so that only the starts of streams begin from the zero state,
+    # as online; 0: every sequence begins from the zero state
+    burn_in: int = 0
     logger: str = "csv"  # a torchrl logger: csv, tensorboard
     log_every: int = 200
     save_every: int = 500  # optimiser steps between training states (also one at each epoch end); 0: never
@@ -42,6 +49,8 @@ class SupervisedConfig:
             raise PhaseRLError(f"trainer.supervised.calibration: must be 'trajectory' or 'mixed', got {self.calibration!r}")
         if not 0.0 <= self.stream_start_share < 1.0:
             raise PhaseRLError(f"trainer.supervised.stream_start_share: must be in [0, 1), got {self.stream_start_share!r}")
+        if self.burn_in < 0:
+            raise PhaseRLError(f"trainer.supervised.burn_in: must be >= 0 samples, got {self.burn_in!r}")
         if self.stream_start_copies < 0 or (self.stream_start_copies and self.calibration != "mixed"):
             raise PhaseRLError("trainer.supervised.stream_start_copies: must be >= 0, and 0 unless calibration=mixed "
                                f"(they are buffer calibrations), got {self.stream_start_copies!r}")

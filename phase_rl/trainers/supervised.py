@@ -22,7 +22,7 @@ from torchrl.record.loggers import get_logger
 from tqdm import tqdm
 
 from phase_rl.data.dataset import load_dataset, split_dataset
-from phase_rl.data.windows import LabelledBatch, gather_windows, stream_start_indices, window_indices
+from phase_rl.data.windows import LabelledBatch, gather_windows, run_length, stream_start_indices, window_indices
 from phase_rl.estimator import calibrate, trajectory_features
 from phase_rl.errors import CheckpointError, PhaseRLError
 from phase_rl.modules.estimator import SHIPPED_CHECKPOINT, TrainedEstimator, estimator_config_from
@@ -101,15 +101,21 @@ class WindowSet:
     ``index`` holds every window of the first ``pool_rows`` trajectories (all of them by
     default), drawn uniformly; ``starts`` the window that begins each trajectory's stream,
     of every row (also those past ``pool_rows``, which are there for their start only).
+
+    With ``burn_in = b`` a streaming sequence comes with the up to ``b`` valid features
+    before it (as many as its run of valid features has), through which the network runs
+    without gradient to the state it would have online; only a sequence that begins a
+    stream (or the run after a gap) starts from the zero state, as online.
     """
 
     def __init__(self, features: torch.Tensor, valid: torch.Tensor, labels: torch.Tensor, length: int,
-                 pool_rows: int | None = None):
-        self.features, self.labels, self.length = features, labels, length
+                 pool_rows: int | None = None, burn_in: int = 0):
+        self.features, self.labels, self.length, self.burn_in = features, labels, length, int(burn_in)
         pool = slice(0, pool_rows)
         self.index = window_indices(valid[pool], labels[pool], length)
         self.starts = stream_start_indices(valid, labels, length)
         self._all = torch.cat([self.index, self.starts])
+        self.runs = run_length(valid).to(torch.int32) if self.burn_in else None
 
     def __len__(self) -> int:
         return len(self.index)
@@ -124,7 +130,7 @@ class WindowSet:
         drawn = torch.cat([uniform, len(self.index) + torch.randint(len(self.starts), (starts,), generator=generator)])
         return drawn[torch.randperm(count, generator=generator)]
 
-    def batch(self, rows: torch.Tensor, estimator: TrainedEstimator) -> tuple[torch.Tensor, torch.Tensor]:
+    def batch(self, rows: torch.Tensor, estimator: TrainedEstimator) -> "TrainingBatch":
         index = self._all[rows]
         windows = estimator.normalise(gather_windows(self.features, index, self.length))
         if estimator.config.streaming:
@@ -132,7 +138,27 @@ class WindowSet:
         else:
             labels = self.labels[index[:, 0], index[:, 1]]
         target = torch.stack([torch.sin(labels), torch.cos(labels)], -1).float()
-        return windows, target
+        if not self.burn_in:
+            return TrainingBatch(windows, target)
+        first = index[:, 1] - self.length + 1  # each sequence's first sample
+        before = self.runs[index[:, 0], (first - 1).clamp(min=0)].long().masked_fill(first == 0, 0)
+        burn = before.clamp(max=self.burn_in)
+        # the burn-in left-aligned, as packed sequences take it: samples first - burn .. first - 1
+        samples = ((first - burn).unsqueeze(1) + torch.arange(self.burn_in)).clamp(max=self.features.shape[1] - 1)
+        prefix = estimator.normalise(self.features[index[:, :1], samples])
+        return TrainingBatch(windows, target, prefix, burn)
+
+
+@dataclass
+class TrainingBatch:
+    """Sequences ``[N, L, 6]`` (normalised), their targets ``[N, L, 2]`` (or ``[N, 2]`` for
+    windows), and the burn-in before each sequence: ``prefix [N, b, 6]`` whose first
+    ``burn [N]`` samples are the features before it (None: no burn-in)."""
+
+    windows: torch.Tensor
+    target: torch.Tensor
+    prefix: torch.Tensor | None = None
+    burn: torch.Tensor | None = None
 
 
 # the chord loss's smoothing (in units of the unit circle): its gradient is defined at zero error
@@ -152,13 +178,32 @@ def phase_loss(output: torch.Tensor, target: torch.Tensor, kind: str) -> torch.T
     return torch.nn.functional.mse_loss(output, target)
 
 
-def window_loss(estimator: TrainedEstimator, windows: torch.Tensor, target: torch.Tensor, kind: str) -> torch.Tensor:
-    """The phase loss; in streaming mode over a sequence, after ``w`` samples of warm-up."""
-    if estimator.config.streaming:
-        output, _ = estimator.network(windows)
-        warmup = estimator.config.window
-        return phase_loss(output[:, warmup:], target[:, warmup:], kind)
-    return phase_loss(estimator.network.window_output(windows), target, kind)
+def window_loss(estimator: TrainedEstimator, batch: TrainingBatch, kind: str) -> torch.Tensor:
+    """The phase loss; in streaming mode over a sequence, on the outputs an online stream
+    emits (from the ``w``-th sample of its run of valid features on)."""
+    if not estimator.config.streaming:
+        return phase_loss(estimator.network.window_output(batch.windows), batch.target, kind)
+    warmup = estimator.config.window
+    if batch.burn is None or not bool((batch.burn > 0).any()):
+        output, _ = estimator.network(batch.windows)
+        return phase_loss(output[:, warmup:], batch.target[:, warmup:], kind)
+    output, _ = estimator.network(batch.windows, burn_in_state(estimator.network, batch.prefix, batch.burn))
+    scored = torch.arange(batch.windows.shape[1]) >= (warmup - batch.burn).unsqueeze(1)  # [N, L]
+    return phase_loss(output[scored], batch.target[scored], kind)
+
+
+def burn_in_state(network, prefix: torch.Tensor, burn: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The LSTM state ``[layers, N, H]`` after the first ``burn [N]`` samples of ``prefix [N, b, 6]``
+    (zero where ``burn`` is 0), without gradient."""
+    layers, size = network.lstm.num_layers, network.lstm.hidden_size
+    hidden = prefix.new_zeros(layers, prefix.shape[0], size)
+    cell = torch.zeros_like(hidden)
+    some = burn > 0
+    with torch.no_grad():
+        packed = torch.nn.utils.rnn.pack_padded_sequence(prefix[some], burn[some], batch_first=True, enforce_sorted=False)
+        _, (h, c) = network.lstm(packed)
+    hidden[:, some], cell[:, some] = h, c
+    return hidden, cell
 
 
 def build_window_sets(cfg: DictConfig) -> tuple[dict[str, WindowSet], Normaliser, float]:
@@ -174,14 +219,17 @@ def build_window_sets(cfg: DictConfig) -> tuple[dict[str, WindowSet], Normaliser
         copies = calibrated_copies(batch, train_cfg.calibration, list(train_cfg.buffer_samples), cfg.seed)
         pool_rows = len(copies) * len(batch.names)  # the rows whose every window is drawn
         if name == "train" and train_cfg.stream_start_copies:
-            copies += stream_start_copies(batch, list(train_cfg.buffer_samples), train_cfg.stream_start_copies,
+            start_buffers = train_cfg.stream_start_buffer_samples or train_cfg.buffer_samples
+            copies += stream_start_copies(batch, list(start_buffers), train_cfg.stream_start_copies,
                                           length, cfg.seed)
         pairs = [trajectory_features(c, batch.rate, model_cfg.features, frame, lengths) for c, frame, lengths in copies]
         features = torch.cat([f for f, _ in pairs])
         valid = torch.cat([v for _, v in pairs])
         raw[name] = (features, valid, batch.labels.repeat(len(copies), 1), batch.rate, pool_rows)
     normaliser = Normaliser.fit(torch.cat([raw[name][0][: raw[name][4]].flatten(0, 1) for name in ("train", "val")]))
-    sets = {name: WindowSet(f, v, labels, length, pool_rows) for name, (f, v, labels, _, pool_rows) in raw.items()}
+    burn_in = train_cfg.burn_in if model_cfg.streaming else 0
+    sets = {name: WindowSet(f, v, labels, length, pool_rows, burn_in)
+            for name, (f, v, labels, _, pool_rows) in raw.items()}
     return sets, normaliser, raw["train"][3]
 
 
@@ -218,7 +266,7 @@ def validation_loss(estimator: TrainedEstimator, windows: WindowSet, rows: torch
     """The mean loss over the validation rows, in eval mode (no dropout)."""
     estimator.eval()
     with torch.no_grad():
-        total = sum(window_loss(estimator, *windows.batch(chunk, estimator), kind).item() * len(chunk)
+        total = sum(window_loss(estimator, windows.batch(chunk, estimator), kind).item() * len(chunk)
                     for chunk in rows.split(4096))
     return total / len(rows)
 
@@ -325,7 +373,7 @@ def train_estimator(cfg: DictConfig, run: Run) -> None:
         bar = tqdm(batches, desc=f"epoch {epoch + 1}/{train_cfg.epochs}", disable=not cfg.progress,
                    initial=progress.step_in_epoch, total=steps_per_epoch)
         for rows in bar:
-            loss = window_loss(estimator, *sets["train"].batch(rows, estimator), train_cfg.loss)
+            loss = window_loss(estimator, sets["train"].batch(rows, estimator), train_cfg.loss)
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()
