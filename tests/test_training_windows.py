@@ -191,3 +191,18 @@ def test_burn_in_scores_the_outputs_an_online_stream_emits():
     expected = torch.cat([phase_loss(first[0, 5:], target[0, 5:], "chord").expand(25),
                           phase_loss(second[0, 10:], target[1, 10:], "chord").expand(20)]).mean()
     torch.testing.assert_close(burnt, expected)
+
+
+def test_burn_in_share_leaves_the_other_sequences_to_the_zero_state():
+    valid = torch.ones(1, 400, dtype=torch.bool)
+    features = torch.randn(1, 400, 6, generator=torch.Generator().manual_seed(4))
+    estimator = TrainedEstimator.load()
+    shared = WindowSet(features, valid, torch.zeros(1, 400), 20, burn_in=30, burn_in_share=0.5)
+    rows = torch.arange(100, len(shared))  # windows from sample 100 on: 30 samples before each
+    burn = shared.batch(rows, estimator).burn
+    assert set(burn.tolist()) == {0, 30}
+    assert 0.4 < (burn == 30).float().mean() < 0.6
+    again = WindowSet(features, valid, torch.zeros(1, 400), 20, burn_in=30, burn_in_share=0.5)
+    assert torch.equal(again.batch(rows, estimator).burn, burn)  # drawn once, seeded
+    everyone = WindowSet(features, valid, torch.zeros(1, 400), 20, burn_in=30)
+    assert (everyone.batch(rows, estimator).burn == 30).all()

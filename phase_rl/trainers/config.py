@@ -34,6 +34,7 @@ class SupervisedConfig:
     # valid features before it, so that only the starts of streams begin from the zero state,
     # as online; 0: every sequence begins from the zero state
     burn_in: int = 0
+    burn_in_share: float = 1.0  # the share of the sequences that get a burn-in; the others start from zero
     logger: str = "csv"  # a torchrl logger: csv, tensorboard
     log_every: int = 200
     save_every: int = 500  # optimiser steps between training states (also one at each epoch end); 0: never
@@ -51,6 +52,8 @@ class SupervisedConfig:
             raise PhaseRLError(f"trainer.supervised.stream_start_share: must be in [0, 1), got {self.stream_start_share!r}")
         if self.burn_in < 0:
             raise PhaseRLError(f"trainer.supervised.burn_in: must be >= 0 samples, got {self.burn_in!r}")
+        if not 0.0 <= self.burn_in_share <= 1.0:
+            raise PhaseRLError(f"trainer.supervised.burn_in_share: must be in [0, 1], got {self.burn_in_share!r}")
         if self.stream_start_copies < 0 or (self.stream_start_copies and self.calibration != "mixed"):
             raise PhaseRLError("trainer.supervised.stream_start_copies: must be >= 0, and 0 unless calibration=mixed "
                                f"(they are buffer calibrations), got {self.stream_start_copies!r}")

@@ -105,17 +105,21 @@ class WindowSet:
     With ``burn_in = b`` a streaming sequence comes with the up to ``b`` valid features
     before it (as many as its run of valid features has), through which the network runs
     without gradient to the state it would have online; only a sequence that begins a
-    stream (or the run after a gap) starts from the zero state, as online.
+    stream (or the run after a gap) starts from the zero state, as online. With
+    ``burn_in_share < 1`` only that share of the windows (drawn once, seeded) gets it, the
+    others begin from the zero state mid-stream.
     """
 
     def __init__(self, features: torch.Tensor, valid: torch.Tensor, labels: torch.Tensor, length: int,
-                 pool_rows: int | None = None, burn_in: int = 0):
+                 pool_rows: int | None = None, burn_in: int = 0, burn_in_share: float = 1.0, seed: int = 0):
         self.features, self.labels, self.length, self.burn_in = features, labels, length, int(burn_in)
         pool = slice(0, pool_rows)
         self.index = window_indices(valid[pool], labels[pool], length)
         self.starts = stream_start_indices(valid, labels, length)
         self._all = torch.cat([self.index, self.starts])
         self.runs = run_length(valid).to(torch.int32) if self.burn_in else None
+        self.burnt = (torch.rand(len(self._all), generator=torch.Generator().manual_seed(seed)) < burn_in_share
+                      if self.burn_in else None)
 
     def __len__(self) -> int:
         return len(self.index)
@@ -142,7 +146,7 @@ class WindowSet:
             return TrainingBatch(windows, target)
         first = index[:, 1] - self.length + 1  # each sequence's first sample
         before = self.runs[index[:, 0], (first - 1).clamp(min=0)].long().masked_fill(first == 0, 0)
-        burn = before.clamp(max=self.burn_in)
+        burn = before.clamp(max=self.burn_in).masked_fill(~self.burnt[rows], 0)
         # the burn-in left-aligned, as packed sequences take it: samples first - burn .. first - 1
         samples = ((first - burn).unsqueeze(1) + torch.arange(self.burn_in)).clamp(max=self.features.shape[1] - 1)
         prefix = estimator.normalise(self.features[index[:, :1], samples])
@@ -228,7 +232,7 @@ def build_window_sets(cfg: DictConfig) -> tuple[dict[str, WindowSet], Normaliser
         raw[name] = (features, valid, batch.labels.repeat(len(copies), 1), batch.rate, pool_rows)
     normaliser = Normaliser.fit(torch.cat([raw[name][0][: raw[name][4]].flatten(0, 1) for name in ("train", "val")]))
     burn_in = train_cfg.burn_in if model_cfg.streaming else 0
-    sets = {name: WindowSet(f, v, labels, length, pool_rows, burn_in)
+    sets = {name: WindowSet(f, v, labels, length, pool_rows, burn_in, train_cfg.burn_in_share, cfg.seed)
             for name, (f, v, labels, _, pool_rows) in raw.items()}
     return sets, normaliser, raw["train"][3]
 
