@@ -266,3 +266,8 @@ def test_an_option_added_after_the_state_was_saved_resumes_where_it_is_off(tmp_p
     assert first_difference(before_loss, {"trainer.supervised": {"lr": 0.001, "loss": "mse"}}, "") is None
     assert first_difference(before_loss, {"trainer.supervised": {"lr": 0.001, "loss": "chord"}}, "") == (
         "trainer.supervised.loss", ABSENT, "chord")
+    # and burn-in, whose off is no burn-in (0 samples; every sequence would get it)
+    assert first_difference(before_loss, {"trainer.supervised": {
+        "lr": 0.001, "burn_in": 0, "burn_in_share": 1.0, "stream_start_buffer_samples": None}}, "") is None
+    assert first_difference(before_loss, {"trainer.supervised": {"lr": 0.001, "burn_in": 300}}, "") == (
+        "trainer.supervised.burn_in", ABSENT, 300)

@@ -99,7 +99,8 @@ def config_sections(cfg: DictConfig, sections: list[str]) -> dict[str, Any]:
 ABSENT = "(absent)"  # how a key one side does not have is reported
 OFF = (None, False)  # the value a config option added later takes to do what the code did before it
 # options added later whose value for what the code did before them is not off
-ADDED_NOT_OFF = {"trainer.supervised.loss": "mse"}
+ADDED_NOT_OFF = {"trainer.supervised.loss": "mse", "trainer.supervised.burn_in": 0,
+                 "trainer.supervised.burn_in_share": 1.0}
 
 
 def first_difference(saved: Any, current: Any, key: str) -> tuple[str, Any, Any] | None:
