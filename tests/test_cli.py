@@ -59,6 +59,8 @@ def test_unknown_stage_is_refused_before_work(tmp_path):
                                            ("trainer.supervised.loss=l1", "trainer.supervised.loss"),
                                            ("trainer.supervised.stream_start_share=1.5",
                                             "trainer.supervised.stream_start_share"),
+                                           ("trainer.supervised.burn_in=-5", "trainer.supervised.burn_in"),
+                                           ("trainer.supervised.burn_in_share=1.5", "trainer.supervised.burn_in_share"),
                                            ("trainer.supervised.init_checkpoint=missing.pt",
                                             "trainer.supervised.init_checkpoint"),
                                            ("trainer.supervised.init_checkpoint=shipped model.hidden_size=64",
