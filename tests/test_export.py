@@ -85,6 +85,31 @@ def test_onnx_file_run_by_onnxruntime_gives_the_pytorch_phases(onnx_export, refe
     assert np.array_equal(np.stack(measured, 1), expected_measured)
 
 
+def test_onnx_export_of_the_half_cycle_centre_gives_the_pytorch_phases(tmp_path, positions, reference):
+    """A foreign program that sets only the frame and the evidence, as before, gets the half
+    cycle's centre too: the step takes what the calibration stood for from the evidence."""
+    estimator = TrainedEstimator.load()
+    estimator.config.features.half_cycle_centre = True
+    checkpoint, path = tmp_path / "half.pt", tmp_path / "half.onnx"
+    estimator.save(checkpoint)
+    assert main(["format=onnx", f"output={path}", f"checkpoint={checkpoint}"]) == 0
+    calibrated, rotation, shipped, _ = reference
+    expected, _ = stream_phases(TrainedEstimator.load(checkpoint), calibrated.double(), rotation.double(), CALIBRATION)
+    expected = expected.numpy()
+    assert np.nanmax(np.abs(np.angle(np.exp(1j * (expected - shipped))))) > 0.01  # the option acts here
+    spec = json.loads(path.with_name("half.onnx.json").read_text())
+    session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    names = [i.name for i in session.get_inputs()]
+    state = _initial_state(spec, calibrated.shape[0])
+    state[names.index("state_frame") - 1] = rotation.numpy()
+    state[names.index("state_evidence") - 1][:] = CALIBRATION
+    phases = []
+    for t in range(calibrated.shape[1]):
+        phase, _, *state = session.run(None, dict(zip(names, [calibrated[:, t].numpy(), *state])))
+        phases.append(phase)
+    _assert_same_phases(np.stack(phases, 1), expected)
+
+
 @pytest.mark.filterwarnings("ignore:`torch.jit.load` is deprecated")
 def test_torchscript_file_gives_the_pytorch_phases(tmp_path, reference):
     calibrated, rotation, expected, _ = reference

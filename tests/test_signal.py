@@ -508,6 +508,96 @@ class TestFeatures:
         with pytest.raises(PhaseRLError, match="model.features.handover_s"):
             FeatureConfig(handover_s=20.0, whole_cycle_centre=True)
 
+    @staticmethod
+    def _ellipse(n: int, start_phase: float, hz: float = 0.5) -> torch.Tensor:
+        """A clean 0.2 m x 4 cm ellipse centred on (0.05, -0.02, 0.01), starting at ``start_phase``."""
+        theta = start_phase + 2 * math.pi * hz * torch.arange(n, dtype=torch.float64) / RATE
+        return torch.stack([0.2 * torch.cos(theta) + 0.05, 0.04 * torch.sin(theta) - 0.02,
+                            torch.full_like(theta, 0.01)], -1)
+
+    def test_half_cycle_centre_centres_and_scales_before_the_first_whole_cycle(self):
+        """Moving outward from mid-stroke, both turning points come within a cycle; from the
+        second on, the centre and the amplitude are those of the half cycle between them, where
+        the running mean and RMS still average a partial cycle."""
+        config, plain = FeatureConfig(handover_s=20.0, half_cycle_centre=True), FeatureConfig(handover_s=20.0)
+        stroke = self._ellipse(210, start_phase=-2.0)  # 0.5 Hz: top at 0.64 s, bottom at 1.64 s, turned by 2 s
+        offset = stroke - stroke[:3].mean(0)
+        true_centre = torch.tensor([0.05, -0.02, 0.01], dtype=torch.float64) - stroke[:3].mean(0)
+        state, reference = self._after_short_buffer(offset[:210], config), self._after_short_buffer(offset[:210], plain)
+        assert state.turns.tolist() == [1.0, 1.0, 1.0] and state.cycle[3] == 0  # both turns, no whole cycle yet
+        half_error = float((running_centre(state, RATE, config) - true_centre).norm())
+        running_error = float((running_centre(reference, RATE, plain) - true_centre).norm())
+        assert half_error < 0.003 and running_error > 0.03
+        amplitude = features_module.half_cycle(state, RATE)[2]  # sqrt(2 x mean square), as the running amplitude
+        assert abs(float(amplitude) - 0.2) < 0.006 and abs(float(torch.sqrt(2 * reference.mean_square)) - 0.2) > 0.02
+        # before the second turn the centre is the running mean's, as without the option
+        early, early_plain = self._after_short_buffer(offset[:150], config), self._after_short_buffer(offset[:150], plain)
+        assert early.turns.tolist() == [1.0, 1.0, 0.0]
+        torch.testing.assert_close(running_centre(early, RATE, config), running_centre(early_plain, RATE, plain))
+
+    def test_half_cycle_centre_does_not_take_the_first_sample_for_a_turn(self):
+        """A stream that starts at the top and moves down has seen one turn at the bottom, not two."""
+        config = FeatureConfig(handover_s=20.0, half_cycle_centre=True)
+        stroke = self._ellipse(150, start_phase=0.0)  # bottom at 1 s
+        state = self._after_short_buffer(stroke - stroke[:3].mean(0), config)
+        assert state.turns.tolist() == [1.0, 0.0, 1.0]
+        with pytest.raises(PhaseRLError, match="model.features.half_cycle_centre"):
+            FeatureConfig(half_cycle_centre=True)  # handover_s: None
+
+    @pytest.mark.parametrize("start_phase", [0.0, 1.0, 2.0, 3.0, 4.0, 5.0])
+    def test_half_cycle_centre_hands_over_when_the_whole_cycle_comes(self, start_phase):
+        """On a stroke whose midrange is not its mean, the first whole cycle is timed when it is
+        without the option (within a sample), and its mean takes over: a wrong half-cycle centre
+        could not keep itself in place by spoiling the timing."""
+        t = torch.arange(700, dtype=torch.float64) / RATE
+        theta = start_phase + 2 * math.pi * 0.4 * t
+        x = 0.1 * (torch.cos(theta) + 0.3 * torch.cos(2 * theta))
+        stroke = torch.stack([x, 0.02 * torch.sin(theta), torch.zeros_like(x)], -1) + 0.05
+        offset = stroke - stroke[:3].mean(0)
+        timed = []
+        for config in (FeatureConfig(handover_s=20.0), FeatureConfig(handover_s=20.0, half_cycle_centre=True)):
+            state, first = FeatureState.initial((), config, torch.float64, calibration_samples=3), None
+            for step in range(len(offset)):
+                _, _, state = feature_step(state, offset[step], RATE, config)
+                first = step if first is None and state.cycle[3] == 1 else first
+            timed.append(first)
+            if config.half_cycle_centre:
+                assert features_module.half_cycle(state, RATE)[0] == 0
+                torch.testing.assert_close(running_centre(state, RATE, config),
+                                           running_centre(state, RATE, config, with_half_cycle=False))
+        assert timed[0] is not None and abs(timed[1] - timed[0]) <= 1
+
+    @pytest.mark.parametrize("start_phase", [-2.0, 2.0])
+    def test_half_cycle_centre_is_the_mean_of_a_stroke_that_dwells_at_one_end(self, start_phase):
+        """A stroke with a flat end and a sharp other end (midrange 0.02 m off its mean): the half
+        cycle between its turning points has its mean, the midpoint of the extremes has not."""
+        config = FeatureConfig(handover_s=20.0, half_cycle_centre=True)
+        theta = start_phase + 2 * math.pi * 0.5 * torch.arange(230, dtype=torch.float64) / RATE
+        x = 0.1 * (torch.cos(theta) + 0.2 * torch.cos(2 * theta))  # turning points at 0 and pi only
+        stroke = torch.stack([x, 0.02 * torch.sin(theta), torch.zeros_like(x)], -1) + 0.05
+        offset = stroke - stroke[:3].mean(0)
+        true_centre = 0.05 - stroke[:3].mean(0)
+        state = self._after_short_buffer(offset, config)
+        assert state.turns.tolist() == [1.0, 1.0, 1.0] and state.cycle[3] == 0
+        midpoint = (state.extremes[:3] + state.extremes[4:7]) / 2
+        plain = FeatureConfig(handover_s=20.0)
+        running = self._after_short_buffer(offset, plain)
+        half_error = float((running_centre(state, RATE, config) - true_centre).norm())
+        assert float((midpoint - true_centre).norm()) > 2 * half_error  # (the early running axis still tilts)
+        assert float((running_centre(running, RATE, plain)
+                      - true_centre).norm()) > 2 * half_error
+
+    def test_half_cycle_centre_leaves_long_calibrations_alone(self):
+        """After a whole-trajectory calibration or a buffer of 1 s or more no feature changes."""
+        stroke = self._ellipse(400, start_phase=-2.0)
+        offset = stroke - stroke.mean(0)
+        frame = torch.eye(3, dtype=torch.float64)
+        for samples in (None, 100, 2000):
+            on, _ = features_offline(offset, RATE, FeatureConfig(handover_s=20.0, half_cycle_centre=True), frame,
+                                     calibration_samples=samples)
+            off, _ = features_offline(offset, RATE, FeatureConfig(handover_s=20.0), frame, calibration_samples=samples)
+            torch.testing.assert_close(on, off, rtol=0, atol=0, equal_nan=True)
+
     def test_skipping_the_whole_cycle_after_the_hand_over_changes_no_feature(self, monkeypatch):
         config = FeatureConfig(handover_s=4.0)  # evidence passes 400 samples two thirds through
         offset = calibrated_sine(600) - calibrated_sine(600)[:3].mean(0)

@@ -73,12 +73,19 @@ class FeatureConfig:
     handover_s: float | None = None
     # the mean over the last whole cycle, once one has been seen, after any buffer (handover_s: null)
     whole_cycle_centre: bool = False
+    # after a buffer shorter than HALF_CYCLE_BUFFER_S, before the first whole cycle, once both turning
+    # points have been seen: the mean and RMS amplitude of the half cycle between them instead of
+    # the running ones (docs/decisions.md)
+    half_cycle_centre: bool = False
 
     def __post_init__(self) -> None:
         if self.scale not in SCALES:
             raise PhaseRLError(f"model.features.scale: must be one of {SCALES}, got {self.scale!r}")
         if self.handover_s is not None and not self.handover_s > 0:
             raise PhaseRLError(f"model.features.handover_s: must be > 0 s or null, got {self.handover_s!r}")
+        if self.half_cycle_centre and self.handover_s is None:
+            raise PhaseRLError("model.features.half_cycle_centre: needs handover_s (the turning points are "
+                               "timed with the whole-cycle centre), got handover_s=null")
         if self.whole_cycle_centre and self.handover_s is not None:
             raise PhaseRLError("model.features.handover_s: must be null with whole_cycle_centre (the whole-cycle "
                                f"centre is then used for good), got {self.handover_s!r}")
@@ -104,6 +111,12 @@ class FeatureState:
     last_half: torch.Tensor  # [..., 4] the same over the half cycle before (number 0: none)
     cycle: torch.Tensor  # [..., 4] mean over the last whole cycle (two half cycles), and 1 once there is one
     side: torch.Tensor  # [...] +1 / -1: above / below the centre by CYCLE_LEVEL at last; 0: not yet
+    # the first cycle's turning points on the running axis (kept at 0 unless half_cycle_centre is set)
+    # [..., 10] the highest and lowest sample (position, projection); the first sample's projection,
+    # and the evidence before it (what the calibration stood for)
+    extremes: torch.Tensor
+    turns: torch.Tensor  # [..., 3] 1 once: a sample seen, the highest turned back from, the lowest turned back from
+    since: torch.Tensor  # [..., 10] since the highest, then since the lowest sample: sum of positions, of |p|^2, number
 
     @classmethod
     def initial(cls, batch_shape, config: FeatureConfig, dtype=torch.float32, device=None,
@@ -131,6 +144,9 @@ class FeatureState:
             last_half=torch.zeros(*batch_shape, 4, dtype=dtype, device=device),
             cycle=torch.zeros(*batch_shape, 4, dtype=dtype, device=device),
             side=torch.zeros(batch_shape, dtype=dtype, device=device),
+            extremes=torch.zeros(*batch_shape, 10, dtype=dtype, device=device),
+            turns=torch.zeros(*batch_shape, 3, dtype=dtype, device=device),
+            since=torch.zeros(*batch_shape, 10, dtype=dtype, device=device),
         )
 
     def calibrated_by(self, rotation: torch.Tensor, samples) -> None:
@@ -181,7 +197,7 @@ def orient_running_axis(axis: torch.Tensor, frame: torch.Tensor) -> torch.Tensor
     return torch.where(flip.unsqueeze(-1), -axis, axis)
 
 
-def running_centre(state: FeatureState, rate: float, config: FeatureConfig) -> torch.Tensor:
+def running_centre(state: FeatureState, rate: float, config: FeatureConfig, with_half_cycle: bool = True) -> torch.Tensor:
     """The centre ``[..., 3]`` the adaptive features are taken around.
 
     The running mean (``centre2``) averages partial cycles at first: after a short buffer it
@@ -189,18 +205,61 @@ def running_centre(state: FeatureState, rate: float, config: FeatureConfig) -> t
     periodic stroke, so once a cycle has been seen the centre starts there and hands over to
     the running mean linearly as the evidence grows to ``handover_s`` (none after a longer
     buffer or a whole-trajectory calibration). With ``whole_cycle_centre`` it stays there.
+    With ``half_cycle_centre`` (and ``with_half_cycle``) the running mean gives way, before the
+    first whole cycle, to the mean of the half cycle between the turning points (:func:`half_cycle`).
     """
     if config.whole_cycle_centre:
         weight = state.cycle[..., 3:]
     elif config.handover_s is None:
         return state.centre2
     else:
-        weight = (1.0 - state.evidence.unsqueeze(-1) / (config.handover_s * rate)).clamp(min=0.0) * state.cycle[..., 3:]
-    return state.centre2 + weight * (state.cycle[..., :3] - state.centre2)
+        weight = _handover_weight(state, rate, config) * state.cycle[..., 3:]
+    base = state.centre2
+    if config.half_cycle_centre and with_half_cycle:
+        weight_half, mean, _ = half_cycle(state, rate)
+        base = base + weight_half * (mean - base)
+    return base + weight * (state.cycle[..., :3] - base)
+
+
+def _handover_weight(state: FeatureState, rate: float, config: FeatureConfig) -> torch.Tensor:
+    """``[..., 1]``: 1 right after a short buffer, falling to 0 as the evidence reaches ``handover_s``."""
+    return (1.0 - state.evidence.unsqueeze(-1) / (config.handover_s * rate)).clamp(min=0.0)
+
+
+def half_cycle(state: FeatureState, rate: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(weight ``[..., 1]``, centre ``[..., 3]``, amplitude ``[..., 1]``) of the half cycle
+    between the first two turning points, the samples from the one extreme to the other.
+
+    For a stroke symmetric in time about its turning points, asymmetric in shape or not (a
+    flat end, a sharp other end), that half cycle has the whole cycle's mean along the axis
+    and its mean square, known half a cycle to a cycle before a whole one has been timed. The weight
+    is 1 after a buffer of up to ``MIN_EVIDENCE`` samples, falling to 0 after one of
+    ``HALF_CYCLE_BUFFER_S`` (whose own mean is then the better start), from the second turn
+    until the first whole cycle has been timed, and 0 before.
+    """
+    turned = state.turns[..., 1:2] * state.turns[..., 2:3] * (1.0 - state.cycle[..., 3:])
+    longest = HALF_CYCLE_BUFFER_S * rate
+    short = ((longest - state.extremes[..., 9:]) / (longest - MIN_EVIDENCE)).clamp(0.0, 1.0)
+    from_high, from_low = state.since[..., :5], state.since[..., 5:]
+    high_first = from_high[..., 4:] >= from_low[..., 4:]
+    # the samples from the earlier extreme up to the later one: all since the earlier, less those after the later
+    later_sample = torch.where(high_first, torch.cat([state.extremes[..., 4:7], (state.extremes[..., 4:7] ** 2).sum(-1, keepdim=True)], -1),
+                               torch.cat([state.extremes[..., :3], (state.extremes[..., :3] ** 2).sum(-1, keepdim=True)], -1))
+    sums = torch.where(high_first, from_high - from_low, from_low - from_high)
+    sums = torch.cat([sums[..., :4] + later_sample, sums[..., 4:] + 1], -1)
+    count = sums[..., 4:].clamp(min=1.0)
+    mean = sums[..., :3] / count
+    # across the axis the half cycle's mean is off by the quadrature motion (2 / pi of it on an
+    # ellipse); there the midpoint of the two extremes is the centre
+    midpoint = (state.extremes[..., :3] + state.extremes[..., 4:7]) / 2
+    centre = midpoint + ((mean - midpoint) * state.axis).sum(-1, keepdim=True) * state.axis
+    mean_square = sums[..., 3:4] / count - 2 * (mean * centre).sum(-1, keepdim=True) + (centre**2).sum(-1, keepdim=True)
+    return short * turned, centre, torch.sqrt(2 * mean_square.clamp(min=0.0))
 
 
 CYCLE_LEVEL = 0.3  # half cycles are timed between crossings of +-0.3 amplitudes around the centre
 CYCLE_GAP_S = 0.25  # a longer gap discards the half cycles being timed
+HALF_CYCLE_BUFFER_S = 1.0  # after a calibration buffer this long or longer, no half-cycle centre
 
 
 def _in_handover(state: FeatureState, rate: float, config: FeatureConfig) -> bool:
@@ -238,18 +297,48 @@ def _whole_cycle(state: FeatureState, position: torch.Tensor, seen: torch.Tensor
     half = torch.where(kept, state.half + (state.half[..., 3:] > 0) * bridge, 0.0)
     last_half = torch.where(kept, state.last_half, 0.0)
 
-    along = ((position - running_centre(state, rate, config)) * state.axis).sum(-1)
+    # (timed around the centre without the half cycle's, which then cannot keep itself from being replaced)
+    along = ((position - running_centre(state, rate, config, with_half_cycle=False)) * state.axis).sum(-1)
     level = CYCLE_LEVEL * torch.sqrt(2 * state.mean_square)
     side = torch.where(seen & (along > level), 1.0, torch.where(seen & (along < -level), -1.0, state.side))
     crossing = ((side != state.side) & (state.side != 0)).unsqueeze(-1)
     whole = last_half + half
     complete = crossing & (half[..., 3:] > 0) & (last_half[..., 3:] > 0)
+    extra = {}
+    if config.half_cycle_centre:
+        extra = _turning_points(state, position, seen, level)
     return dict(
+        **extra,
         side=side,
         cycle=torch.where(complete, torch.cat([whole[..., :3] / whole[..., 3:].clamp(min=1), one], -1), state.cycle),
         last_half=torch.where(crossing, half, last_half),
         half=torch.where(crossing, here, half + (half[..., 3:] > 0) * here),
     )
+
+
+def _turning_points(state: FeatureState, position: torch.Tensor, seen: torch.Tensor, level: torch.Tensor) -> dict:
+    """The highest and lowest positions on the running axis since the stream's start, the sums
+    of the samples since each, and whether it has turned back from each by ``level``
+    (CYCLE_LEVEL amplitudes). An extreme within a third of ``level`` of the first sample is
+    where the stream began, not a turn."""
+    axis = torch.where(state.axis[..., :1] < 0, -state.axis, state.axis)  # a sign the running axis cannot flip
+    u = (position * axis).sum(-1, keepdim=True)
+    seen_, level = seen.unsqueeze(-1), level.unsqueeze(-1)
+    first = seen_ & (state.turns[..., :1] == 0)
+    here = torch.cat([position, u], -1)
+    start = torch.where(first, torch.cat([u, state.evidence.unsqueeze(-1)], -1), state.extremes[..., 8:])
+    high, low = state.extremes[..., :4], state.extremes[..., 4:8]
+    new_high, new_low = first | (seen_ & (u > high[..., 3:])), first | (seen_ & (u < low[..., 3:]))
+    high, low = torch.where(new_high, here, high), torch.where(new_low, here, low)
+    sample = torch.cat([position, (position**2).sum(-1, keepdim=True), torch.ones_like(u)], -1) * seen_
+    from_high = torch.where(new_high, sample, state.since[..., :5] + sample)
+    from_low = torch.where(new_low, sample, state.since[..., 5:] + sample)
+    turned_high = (state.turns[..., 1:2] > 0) | (seen_ & (high[..., 3:] - u > level) & (high[..., 3:] - start[..., :1] > level / 3))
+    turned_low = (state.turns[..., 2:3] > 0) | (seen_ & (u - low[..., 3:] > level) & (start[..., :1] - low[..., 3:] > level / 3))
+    seen_any = (state.turns[..., :1] > 0) | seen_
+    return dict(extremes=torch.cat([high, low, start], -1),
+                turns=torch.cat([seen_any, turned_high, turned_low], -1).to(position.dtype),
+                since=torch.cat([from_high, from_low], -1))
 
 
 def feature_step(
@@ -280,6 +369,9 @@ def feature_step(
         last_half=state.last_half,
         cycle=state.cycle,
         side=state.side,
+        extremes=state.extremes,
+        turns=state.turns,
+        since=state.since,
     )
     if config.scale == "none":
         features = torch.cat([position, velocity], -1)
@@ -314,6 +406,9 @@ def feature_step(
             offset = (to_running @ offset.unsqueeze(-1)).squeeze(-1)
             velocity = (to_running @ velocity.unsqueeze(-1)).squeeze(-1)
         amplitude = torch.sqrt(2 * mean_square).unsqueeze(-1)
+        if config.half_cycle_centre:
+            weight_half, _, amplitude_half = half_cycle(new_state, rate)
+            amplitude = amplitude + weight_half * (amplitude_half - amplitude)
         velocity_amplitude = torch.sqrt(2 * velocity_square).unsqueeze(-1)
         features = torch.cat([offset / amplitude, velocity / velocity_amplitude], -1)
     features = features.masked_fill(~valid.unsqueeze(-1), float("nan"))
