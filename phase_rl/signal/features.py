@@ -40,6 +40,12 @@ Two scalings (``FeatureConfig.scale``):
   seen). The running mean lags a drifting centre by two time constants (6 s); the last whole
   cycle by about three quarters of a period, and it is the centre of the stroke, symmetric
   or not (docs/decisions.md).
+
+  With ``half_cycle_centre`` (and ``handover_s``), after a buffer shorter than
+  ``HALF_CYCLE_BUFFER_S``, the centre and the position amplitude are, from the second
+  turning point until the first whole cycle has been timed, those of the half cycle between
+  the first two turning points (:func:`half_cycle`): half a cycle to a cycle earlier than the
+  whole cycle's, and right for a stroke symmetric in time about its turning points.
 """
 
 from __future__ import annotations
