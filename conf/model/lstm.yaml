@@ -11,3 +11,4 @@ features:
   time_constant_s: 3.0
   running_axis: true
   handover_s: 20.0  # the whole-cycle centre after a buffer shorter than 20 s (docs/decisions.md)
+  half_cycle_centre: true  # the first cycle: the half cycle between the turning points, after a buffer under 1 s
