@@ -238,26 +238,26 @@ def half_cycle(state: FeatureState, rate: float) -> tuple[torch.Tensor, torch.Te
 
     For a stroke symmetric in time about its turning points, asymmetric in shape or not (a
     flat end, a sharp other end), that half cycle has the whole cycle's mean along the axis
-    and its mean square, known half a cycle to a cycle before a whole one has been timed. The weight
-    is 1 after a buffer of up to ``MIN_EVIDENCE`` samples, falling to 0 after one of
+    and its mean square, known half a cycle to a cycle before a whole one has been timed. The
+    weight is 1 after a buffer of up to ``MIN_EVIDENCE`` samples, falling to 0 after one of
     ``HALF_CYCLE_BUFFER_S`` (whose own mean is then the better start), from the second turn
     until the first whole cycle has been timed, and 0 before.
     """
     turned = state.turns[..., 1:2] * state.turns[..., 2:3] * (1.0 - state.cycle[..., 3:])
     longest = HALF_CYCLE_BUFFER_S * rate
     short = ((longest - state.extremes[..., 9:]) / (longest - MIN_EVIDENCE)).clamp(0.0, 1.0)
+    highest, lowest = state.extremes[..., :3], state.extremes[..., 4:7]
     from_high, from_low = state.since[..., :5], state.since[..., 5:]
     high_first = from_high[..., 4:] >= from_low[..., 4:]
     # the samples from the earlier extreme up to the later one: all since the earlier, less those after the later
-    later_sample = torch.where(high_first, torch.cat([state.extremes[..., 4:7], (state.extremes[..., 4:7] ** 2).sum(-1, keepdim=True)], -1),
-                               torch.cat([state.extremes[..., :3], (state.extremes[..., :3] ** 2).sum(-1, keepdim=True)], -1))
+    later = torch.where(high_first, lowest, highest)
     sums = torch.where(high_first, from_high - from_low, from_low - from_high)
-    sums = torch.cat([sums[..., :4] + later_sample, sums[..., 4:] + 1], -1)
+    sums = torch.cat([sums[..., :3] + later, sums[..., 3:4] + (later**2).sum(-1, keepdim=True), sums[..., 4:] + 1], -1)
     count = sums[..., 4:].clamp(min=1.0)
     mean = sums[..., :3] / count
     # across the axis the half cycle's mean is off by the quadrature motion (2 / pi of it on an
     # ellipse); there the midpoint of the two extremes is the centre
-    midpoint = (state.extremes[..., :3] + state.extremes[..., 4:7]) / 2
+    midpoint = (highest + lowest) / 2
     centre = midpoint + ((mean - midpoint) * state.axis).sum(-1, keepdim=True) * state.axis
     mean_square = sums[..., 3:4] / count - 2 * (mean * centre).sum(-1, keepdim=True) + (centre**2).sum(-1, keepdim=True)
     return short * turned, centre, torch.sqrt(2 * mean_square.clamp(min=0.0))
