@@ -93,10 +93,12 @@ def test_onnx_export_of_the_half_cycle_centre_gives_the_pytorch_phases(tmp_path,
     checkpoint, path = tmp_path / "half.pt", tmp_path / "half.onnx"
     estimator.save(checkpoint)
     assert main(["format=onnx", f"output={path}", f"checkpoint={checkpoint}"]) == 0
-    calibrated, rotation, shipped, _ = reference
+    calibrated, rotation, _, _ = reference
     expected, _ = stream_phases(TrainedEstimator.load(checkpoint), calibrated.double(), rotation.double(), CALIBRATION)
     expected = expected.numpy()
-    assert np.nanmax(np.abs(np.angle(np.exp(1j * (expected - shipped))))) > 0.01  # the option acts here
+    estimator.config.features.half_cycle_centre = False
+    without, _ = stream_phases(estimator, calibrated.double(), rotation.double(), CALIBRATION)
+    assert np.nanmax(np.abs(np.angle(np.exp(1j * (expected - without.numpy()))))) > 0.01  # the option acts here
     spec = json.loads(path.with_name("half.onnx.json").read_text())
     session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     names = [i.name for i in session.get_inputs()]
