@@ -1,9 +1,10 @@
 """Estimators on the one real recording in reach: the Vicon Nexus sample (HAN1, HAN2).
 
-    python scripts/real_sample.py [--checkpoint PATH ...] [--file CSV]
+    python scripts/real_sample.py [--checkpoint PATH ...] [--file CSV] [--buffers L ...]
 
 The shipped LSTM (and each ``--checkpoint``) and the baselines, online, with a
-whole-trajectory calibration and with a 2 s buffer (l = 200), against the PCA + Hilbert
+whole-trajectory calibration and with a 2 s buffer (l = 200; ``--buffers``, 0 for the whole
+trajectory, sets others), against the PCA + Hilbert
 labels of the recording itself. Scored from 2.5 to 5.5 s of the 6 s recording: the labels'
 edges and the buffer leave nothing else. Two markers over 3 s: a check against regressions.
 """
@@ -25,7 +26,7 @@ from phase_rl.signal.labels import phase_labels
 
 SAMPLE = Path(__file__).resolve().parents[1] / "tests" / "data" / "vicon_nexus_trajectories.csv"
 MARKERS = ("HAN1", "HAN2")
-BUFFERS = (None, 200)
+BUFFERS = (0, 200)  # 0: calibrated on the whole trajectory
 SCORED = slice(250, 550)
 BASELINES = ("phase_portrait", "echt", "afo")
 
@@ -34,7 +35,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--checkpoint", nargs="*", default=[], help="more estimator checkpoints")
     parser.add_argument("--file", type=Path, default=SAMPLE, help="a Vicon Nexus CSV with HAN1 and HAN2")
+    parser.add_argument("--buffers", nargs="+", type=int, default=list(BUFFERS),
+                        help="calibration buffers l in samples (0: the whole trajectory)")
     args = parser.parse_args()
+    buffers = [l or None for l in args.buffers]
     torch.set_num_threads(1)
     recordings = []
     for marker in MARKERS:
@@ -51,18 +55,18 @@ def main() -> None:
         estimator = TrainedEstimator.load(path)
         rows[path or "phase_rl LSTM (shipped)"] = [
             score(estimate_offline(estimator, positions, l)[0], labels)
-            for positions, labels, _ in recordings for l in BUFFERS
+            for positions, labels, _ in recordings for l in buffers
         ]
     for name in BASELINES:
         cells = []
         for positions, labels, rate in recordings:
-            for l in BUFFERS:
+            for l in buffers:
                 calibrated, _ = calibrate(positions, l)
                 if l:
                     calibrated[:, : l - 1] = float("nan")  # nothing before the buffer is full
                 cells.append(score(estimate_baseline(name, calibrated[0].numpy(), rate), labels))
         rows[name] = cells
-    columns = [f"{m}, {'whole trajectory' if l is None else f'l = {l}'}" for m in MARKERS for l in BUFFERS]
+    columns = [f"{m}, {'whole trajectory' if l is None else f'l = {l}'}" for m in MARKERS for l in buffers]
     print("| estimator | " + " | ".join(columns) + " |")
     print("| --- " * (len(columns) + 1) + "|")
     for name, cells in rows.items():
