@@ -66,14 +66,14 @@ def onnx_export(tmp_path_factory):
     return path
 
 
-def test_onnx_file_run_by_onnxruntime_gives_the_pytorch_phases(onnx_export, reference):
-    calibrated, rotation, expected, expected_measured = reference
-    spec = json.loads(onnx_export.with_name("step.onnx.json").read_text())
-    assert spec["rate_hz"] == 100.0 and spec["inputs"][0]["name"] == "calibrated"
-    session = onnxruntime.InferenceSession(str(onnx_export), providers=["CPUExecutionProvider"])
+def _onnx_phases(path, calibrated: torch.Tensor, rotation: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+    """Phases and measured flags ``[N, T]`` of the export at ``path``, run by onnxruntime as a
+    foreign program runs it: the initial state from the JSON, the calibration's rotation and
+    the samples it was fitted on put in."""
+    spec = json.loads(path.with_name(path.name + ".json").read_text())
+    session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     names = [i.name for i in session.get_inputs()]
-    n = calibrated.shape[0]
-    state = _initial_state(spec, n)
+    state = _initial_state(spec, calibrated.shape[0])
     state[names.index("state_frame") - 1] = rotation.numpy()  # the calibration's rotation
     state[names.index("state_evidence") - 1][:] = CALIBRATION  # and the samples it was fitted on
     phases, measured = [], []
@@ -81,11 +81,19 @@ def test_onnx_file_run_by_onnxruntime_gives_the_pytorch_phases(onnx_export, refe
         phase, flag, *state = session.run(None, dict(zip(names, [calibrated[:, t].numpy(), *state])))
         phases.append(phase)
         measured.append(flag)
-    _assert_same_phases(np.stack(phases, 1), expected)
-    assert np.array_equal(np.stack(measured, 1), expected_measured)
+    return np.stack(phases, 1), np.stack(measured, 1)
 
 
-def test_onnx_export_of_the_half_cycle_centre_gives_the_pytorch_phases(tmp_path, positions, reference):
+def test_onnx_file_run_by_onnxruntime_gives_the_pytorch_phases(onnx_export, reference):
+    calibrated, rotation, expected, expected_measured = reference
+    spec = json.loads(onnx_export.with_name("step.onnx.json").read_text())
+    assert spec["rate_hz"] == 100.0 and spec["inputs"][0]["name"] == "calibrated"
+    phases, measured = _onnx_phases(onnx_export, calibrated, rotation)
+    _assert_same_phases(phases, expected)
+    assert np.array_equal(measured, expected_measured)
+
+
+def test_onnx_export_of_the_half_cycle_centre_gives_the_pytorch_phases(tmp_path, reference):
     """A foreign program that sets only the frame and the evidence, as before, gets the half
     cycle's centre too: the step takes what the calibration stood for from the evidence."""
     estimator = TrainedEstimator.load()
@@ -99,17 +107,7 @@ def test_onnx_export_of_the_half_cycle_centre_gives_the_pytorch_phases(tmp_path,
     estimator.config.features.half_cycle_centre = False
     without, _ = stream_phases(estimator, calibrated.double(), rotation.double(), CALIBRATION)
     assert np.nanmax(np.abs(np.angle(np.exp(1j * (expected - without.numpy()))))) > 0.01  # the option acts here
-    spec = json.loads(path.with_name("half.onnx.json").read_text())
-    session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    names = [i.name for i in session.get_inputs()]
-    state = _initial_state(spec, calibrated.shape[0])
-    state[names.index("state_frame") - 1] = rotation.numpy()
-    state[names.index("state_evidence") - 1][:] = CALIBRATION
-    phases = []
-    for t in range(calibrated.shape[1]):
-        phase, _, *state = session.run(None, dict(zip(names, [calibrated[:, t].numpy(), *state])))
-        phases.append(phase)
-    _assert_same_phases(np.stack(phases, 1), expected)
+    _assert_same_phases(_onnx_phases(path, calibrated, rotation)[0], expected)
 
 
 @pytest.mark.filterwarnings("ignore:`torch.jit.load` is deprecated")

@@ -523,7 +523,7 @@ class TestFeatures:
         stroke = self._ellipse(210, start_phase=-2.0)  # 0.5 Hz: top at 0.64 s, bottom at 1.64 s, turned by 2 s
         offset = stroke - stroke[:3].mean(0)
         true_centre = torch.tensor([0.05, -0.02, 0.01], dtype=torch.float64) - stroke[:3].mean(0)
-        state, reference = self._after_short_buffer(offset[:210], config), self._after_short_buffer(offset[:210], plain)
+        state, reference = self._after_short_buffer(offset, config), self._after_short_buffer(offset, plain)
         assert state.turns.tolist() == [1.0, 1.0, 1.0] and state.cycle[3] == 0  # both turns, no whole cycle yet
         half_error = float((running_centre(state, RATE, config) - true_centre).norm())
         running_error = float((running_centre(reference, RATE, plain) - true_centre).norm())
@@ -584,8 +584,7 @@ class TestFeatures:
         running = self._after_short_buffer(offset, plain)
         half_error = float((running_centre(state, RATE, config) - true_centre).norm())
         assert float((midpoint - true_centre).norm()) > 2 * half_error  # (the early running axis still tilts)
-        assert float((running_centre(running, RATE, plain)
-                      - true_centre).norm()) > 2 * half_error
+        assert float((running_centre(running, RATE, plain) - true_centre).norm()) > 2 * half_error
 
     def test_half_cycle_centre_leaves_long_calibrations_alone(self):
         """After a whole-trajectory calibration or a buffer of 1 s or more no feature changes."""

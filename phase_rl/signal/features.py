@@ -219,17 +219,12 @@ def running_centre(state: FeatureState, rate: float, config: FeatureConfig, with
     elif config.handover_s is None:
         return state.centre2
     else:
-        weight = _handover_weight(state, rate, config) * state.cycle[..., 3:]
+        weight = (1.0 - state.evidence.unsqueeze(-1) / (config.handover_s * rate)).clamp(min=0.0) * state.cycle[..., 3:]
     base = state.centre2
     if config.half_cycle_centre and with_half_cycle:
         weight_half, mean, _ = half_cycle(state, rate)
         base = base + weight_half * (mean - base)
     return base + weight * (state.cycle[..., :3] - base)
-
-
-def _handover_weight(state: FeatureState, rate: float, config: FeatureConfig) -> torch.Tensor:
-    """``[..., 1]``: 1 right after a short buffer, falling to 0 as the evidence reaches ``handover_s``."""
-    return (1.0 - state.evidence.unsqueeze(-1) / (config.handover_s * rate)).clamp(min=0.0)
 
 
 def half_cycle(state: FeatureState, rate: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
