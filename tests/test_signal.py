@@ -597,6 +597,113 @@ class TestFeatures:
             off, _ = features_offline(offset, RATE, FeatureConfig(handover_s=20.0), frame, calibration_samples=samples)
             torch.testing.assert_close(on, off, rtol=0, atol=0, equal_nan=True)
 
+    HARMONIC = FeatureConfig(handover_s=20.0, half_cycle_centre=True, harmonic_centre=True)
+
+    def _harmonic_run(self, offset: torch.Tensor, config: FeatureConfig, calibration_samples=3):
+        """Features ``[T, 6]``, the harmonic fit's weights ``[T]`` and centres ``[T, 3]``, and the states."""
+        state = FeatureState.initial((), config, torch.float64, calibration_samples=calibration_samples)
+        features, weights, centres, states = [], [], [], []
+        for t in range(len(offset)):
+            f, _, state = feature_step(state, offset[t], RATE, config)
+            weight, centre, _ = features_module.harmonic_fit(state, running_centre(state, RATE, config), RATE, config)
+            features.append(f)
+            weights.append(weight[0] if config.harmonic_centre else torch.zeros((), dtype=torch.float64))
+            centres.append(centre)
+            states.append(state)
+        return torch.stack(features), torch.stack(weights), torch.stack(centres), states
+
+    @pytest.mark.parametrize("start_phase", [-2.0, 0.2, 1.0, 3.0])
+    def test_harmonic_centre_finds_the_centre_before_the_first_turn(self, start_phase):
+        """From a tenth of a second after a 3-sample buffer until the second turning point (or the
+        first whole cycle), the centre along the running axis is that of the oscillation fitted
+        to what has been seen, where the running mean is the mean of part of a stroke; the
+        statistics, the velocity and, from the second turn, every feature are as without it."""
+        plain = FeatureConfig(handover_s=20.0, half_cycle_centre=True)
+        stroke = self._ellipse(380, start_phase=start_phase)
+        offset = stroke - stroke[:3].mean(0)
+        true_centre = torch.tensor([0.05, -0.02, 0.01], dtype=torch.float64) - stroke[:3].mean(0)
+        on, weights, centres, states = self._harmonic_run(offset, self.HARMONIC)
+        off, _, _, plain_states = self._harmonic_run(offset, plain)
+        # (a stream that starts at a turning point sees its second turn there only when it has timed a whole cycle)
+        second = next(t for t, s in enumerate(states) if s.turns[1] * s.turns[2] + s.cycle[3] > 0)
+        assert (weights[10:second] == 1).all() and (weights[:10] == 0).all() and (weights[second:] == 0).all()
+        axes = torch.stack([s.axis for s in states[10:second]])
+        fitted_error = ((centres[10:second] - true_centre) * axes).sum(-1).abs()
+        running = torch.stack([running_centre(s, RATE, plain) for s in plain_states[10:second]])
+        assert float(fitted_error.max()) < 1e-6  # exact on a clean ellipse
+        assert float(((running - true_centre) * axes).sum(-1).abs().max()) > 0.05
+        # the position the network sees is taken around it, in units of the fitted amplitude: the
+        # phase's cosine (but for the running axis's early tilt); the velocity and the statistics
+        # are untouched
+        theta = start_phase + 2 * math.pi * 0.5 * torch.arange(len(offset), dtype=torch.float64) / RATE
+        assert float((on[10:second, 0] - torch.cos(theta[10:second])).abs().max()) < 0.06
+        assert float((off[10:second, 0] - torch.cos(theta[10:second])).abs().max()) > 0.3
+        torch.testing.assert_close(on[:, 3:], off[:, 3:], rtol=0, atol=0, equal_nan=True)
+        torch.testing.assert_close(on[second:], off[second:], rtol=0, atol=0, equal_nan=True)
+        for name in ("centre2", "mean_square", "velocity_square", "covariance", "axis", "extremes", "cycle"):
+            torch.testing.assert_close(getattr(states[-1], name), getattr(plain_states[-1], name), rtol=0, atol=0)
+
+    def test_harmonic_centre_with_marker_noise_beats_the_running_mean(self):
+        """With 1 mm of marker noise the fit is within 15 mm from 0.6 s on (the integrals
+        average the noise out), and on average within half the running mean's error."""
+        plain = FeatureConfig(handover_s=20.0, half_cycle_centre=True)
+        for start_phase, seed in ((-2.0, 0), (1.0, 1), (3.0, 2)):
+            stroke = self._ellipse(160, start_phase=start_phase)
+            noise = 0.001 * torch.randn(stroke.shape, generator=torch.Generator().manual_seed(seed), dtype=stroke.dtype)
+            offset = stroke + noise - (stroke + noise)[:3].mean(0)
+            true_centre = torch.tensor([0.05, -0.02, 0.01], dtype=torch.float64) - (stroke + noise)[:3].mean(0)
+            _, weights, centres, states = self._harmonic_run(offset, self.HARMONIC)
+            _, _, _, plain_states = self._harmonic_run(offset, plain)
+            axes = torch.stack([s.axis for s in states])
+            running = torch.stack([running_centre(s, RATE, plain) for s in plain_states])
+            fitted = torch.where(weights.unsqueeze(-1) > 0, centres, running)
+            fitted_error = ((fitted - true_centre) * axes).sum(-1).abs()
+            running_error = ((running - true_centre) * axes).sum(-1).abs()
+            assert float(fitted_error[60:].max()) < 0.015
+            assert float(fitted_error.mean()) < 0.5 * float(running_error.mean())
+
+    def test_harmonic_centre_gives_way_where_the_stroke_is_not_harmonic(self):
+        """A stroke with a strong second harmonic (a flat end) leaves more of itself unexplained
+        than ``HARMONIC_RESIDUAL`` once the fit has seen its turning point: the running centre
+        is kept there, while a harmonic stroke's fit is kept throughout."""
+        plain = FeatureConfig(handover_s=20.0, half_cycle_centre=True)
+        kept = []
+        for second_harmonic in (0.0, 0.3):
+            theta = 1.0 + 2 * math.pi * 0.5 * torch.arange(200, dtype=torch.float64) / RATE
+            x = 0.1 * (torch.cos(theta) + second_harmonic * torch.cos(2 * theta))
+            stroke = torch.stack([x, torch.zeros_like(x), torch.zeros_like(x)], -1) + 0.05  # only x moves
+            _, weights, centres, states = self._harmonic_run(stroke - stroke[:3].mean(0), self.HARMONIC)
+            running = torch.stack([running_centre(s, RATE, plain) for s in states])
+            assert (weights[10:150] == 1).all()  # (until the second turn, at 1.7 s)
+            kept.append((centres[10:150] != running[10:150]).any(-1).double().mean())
+        assert kept[0] == 1 and kept[1] < 0.5
+
+    def test_harmonic_centre_gives_way_to_a_slow_fit_a_gap_and_a_long_buffer(self):
+        """A fitted frequency under the band (what a dwell at a turning point fits) is no fit; a
+        gap ends the fit; after a buffer of 0.3 s or more, or a whole-trajectory calibration,
+        no feature changes."""
+        plain = FeatureConfig(handover_s=20.0, half_cycle_centre=True)
+        for hz, acts in ((0.2, False), (0.4, True)):
+            slow = self._ellipse(80, start_phase=-2.0, hz=hz)
+            _, weights, centres, plain_states = self._harmonic_run(slow - slow[:3].mean(0), self.HARMONIC)
+            running = torch.stack([running_centre(s, RATE, plain) for s in plain_states])
+            assert bool((weights[20:] == 1).all()) and bool(torch.equal(centres[20:], running[20:])) is not acts
+        stroke = self._ellipse(200, start_phase=-2.0)
+        gapped = stroke.clone()
+        gapped[40:43] = float("nan")
+        _, weights, _, states = self._harmonic_run(gapped - stroke[:3].mean(0), self.HARMONIC)
+        assert (weights[20:40] == 1).all() and (weights[40:] == 0).all() and states[-1].harmonic[1] == 1
+        frame = torch.eye(3, dtype=torch.float64)
+        offset = stroke - stroke.mean(0)
+        for samples in (None, 30, 100):
+            on, _ = features_offline(offset, RATE, self.HARMONIC, frame, calibration_samples=samples)
+            off, _ = features_offline(offset, RATE, plain, frame, calibration_samples=samples)
+            torch.testing.assert_close(on, off, rtol=0, atol=0, equal_nan=True)
+        _, weights, _, _ = self._harmonic_run(offset, self.HARMONIC, calibration_samples=20)
+        assert float(weights.max()) == pytest.approx(0.5)  # fading out between 10 and 30 samples
+        with pytest.raises(PhaseRLError, match="model.features.harmonic_centre"):
+            FeatureConfig(handover_s=20.0, harmonic_centre=True)  # half_cycle_centre: False
+
     def test_skipping_the_whole_cycle_after_the_hand_over_changes_no_feature(self, monkeypatch):
         config = FeatureConfig(handover_s=4.0)  # evidence passes 400 samples two thirds through
         offset = calibrated_sine(600) - calibrated_sine(600)[:3].mean(0)

@@ -9,13 +9,14 @@
 # from the checkpoint shipped before them (commit f2f9253, itself this experiment with the
 # MSE run in the eighth session on commit a101556's; docs/decisions.md, "More participants"
 # and "The chord loss"); since the thirteenth session its weights are served with
-# model.features.half_cycle_centre=true, which they were trained without. To reproduce them
-# (the rounds ran before the option existed, hence its =false):
+# model.features.half_cycle_centre=true, since the fourteenth also with
+# model.features.harmonic_centre=true, which they were trained without. To reproduce them
+# (the rounds ran before the options existed, hence their =false):
 #   mkdir -p round0/checkpoints
 #   git show f2f9253:phase_rl/checkpoints/estimator.pt > round0/checkpoints/estimator.pt
 #   for k in 1 2 3 4; do python -m phase_rl.train +experiment=estimator_finetune threads=1 \
 #       hydra.run.dir=round$k trainer.supervised.init_checkpoint=round$((k-1))/checkpoints/estimator.pt \
-#       model.features.half_cycle_centre=false; done
+#       model.features.half_cycle_centre=false model.features.harmonic_centre=false; done
 name: estimator_finetune
 stages: [estimator, estimator_eval]
 defaults:

@@ -12,3 +12,4 @@ features:
   running_axis: true
   handover_s: 20.0  # the whole-cycle centre after a buffer shorter than 20 s (docs/decisions.md)
   half_cycle_centre: true  # the first cycle: the half cycle between the turning points, after a buffer under 1 s
+  harmonic_centre: true  # until the second turning point: centre and amplitude of a harmonic fit, after a buffer of <= 10 samples

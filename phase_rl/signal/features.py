@@ -46,6 +46,13 @@ Two scalings (``FeatureConfig.scale``):
   turning point until the first whole cycle has been timed, those of the half cycle between
   the first two turning points (:func:`half_cycle`): half a cycle to a cycle earlier than the
   whole cycle's, and right for a stroke symmetric in time about its turning points.
+
+  With ``harmonic_centre`` (and ``half_cycle_centre``), after a buffer of at most
+  ``MIN_EVIDENCE`` samples (fading out by ``HARMONIC_BUFFER_S``), the position the network
+  sees is taken, until the second turning point, around the centre and in units of the
+  amplitude of a harmonic oscillation fitted to everything seen since the stream's start
+  (:func:`harmonic_fit`), where the stroke is one: the running mean is then still the mean
+  of a partial stroke, far from its centre. The running statistics keep their own centre.
 """
 
 from __future__ import annotations
@@ -83,6 +90,10 @@ class FeatureConfig:
     # points have been seen: the mean and RMS amplitude of the half cycle between them instead of
     # the running ones (docs/decisions.md)
     half_cycle_centre: bool = False
+    # after a buffer of at most MIN_EVIDENCE samples, until the second turning point: the features'
+    # position around the centre of a harmonic oscillation fitted to the samples since the start
+    # (docs/decisions.md)
+    harmonic_centre: bool = False
 
     def __post_init__(self) -> None:
         if self.scale not in SCALES:
@@ -92,6 +103,9 @@ class FeatureConfig:
         if self.half_cycle_centre and self.handover_s is None:
             raise PhaseRLError("model.features.half_cycle_centre: needs handover_s (the turning points are "
                                "timed with the whole-cycle centre), got handover_s=null")
+        if self.harmonic_centre and not self.half_cycle_centre:
+            raise PhaseRLError("model.features.harmonic_centre: needs half_cycle_centre (it ends at the second "
+                               "turning point), got half_cycle_centre=false")
         if self.whole_cycle_centre and self.handover_s is not None:
             raise PhaseRLError("model.features.handover_s: must be null with whole_cycle_centre (the whole-cycle "
                                f"centre is then used for good), got {self.handover_s!r}")
@@ -123,6 +137,12 @@ class FeatureState:
     extremes: torch.Tensor
     turns: torch.Tensor  # [..., 3] 1 once: a sample seen, the highest turned back from, the lowest turned back from
     since: torch.Tensor  # [..., 10] since the highest, then since the lowest sample: sum of positions, of |p|^2, number
+    # the harmonic fits since the stream's start (kept at 0 unless harmonic_centre is set), [..., 45]:
+    # samples seen, 1 once a gap ended them, the evidence before the first sample (what the
+    # calibration stood for); then per coordinate the first sample, the last one less it, its first
+    # and second integrals, and the normal equations (6 sums of regressor products, 3 of regressor x
+    # target, and the sum of the target's squares)
+    harmonic: torch.Tensor
 
     @classmethod
     def initial(cls, batch_shape, config: FeatureConfig, dtype=torch.float32, device=None,
@@ -153,6 +173,7 @@ class FeatureState:
             extremes=torch.zeros(*batch_shape, 10, dtype=dtype, device=device),
             turns=torch.zeros(*batch_shape, 3, dtype=dtype, device=device),
             since=torch.zeros(*batch_shape, 10, dtype=dtype, device=device),
+            harmonic=torch.zeros(*batch_shape, 45, dtype=dtype, device=device),
         )
 
     def calibrated_by(self, rotation: torch.Tensor, samples) -> None:
@@ -256,6 +277,95 @@ def half_cycle(state: FeatureState, rate: float) -> tuple[torch.Tensor, torch.Te
     centre = midpoint + ((mean - midpoint) * state.axis).sum(-1, keepdim=True) * state.axis
     mean_square = sums[..., 3:4] / count - 2 * (mean * centre).sum(-1, keepdim=True) + (centre**2).sum(-1, keepdim=True)
     return short * turned, centre, torch.sqrt(2 * mean_square.clamp(min=0.0))
+
+
+HARMONIC_BUFFER_S = 0.3  # after a calibration buffer this long or longer, no harmonic centre
+HARMONIC_MIN_SAMPLES = 10  # samples since the start before the fit is used
+HARMONIC_BAND_HZ = (0.3, 3.0)  # a fitted frequency outside it is no fit (a dwell fits a slow oscillation)
+HARMONIC_RESIDUAL = 1e-3  # a fit leaving more of the integrated stroke's sum of squares unexplained is no fit
+HARMONIC_AXIS_SHARE = 0.9  # the fitted amplitude needs fits of coordinates making this much of the running axis
+
+
+def _harmonic_sums(state: FeatureState, position: torch.Tensor, seen: torch.Tensor, rate: float) -> torch.Tensor:
+    """The harmonic fits' sums after ``position [..., 3]`` (``seen [...]``: measured).
+
+    A harmonic oscillation about ``c`` obeys x'' = -w^2 (x - c); integrated twice from the
+    stream's first sample, with w = x - x_0, it is linear in its unknowns:
+    ``w(t) = v_0 t - w^2 W(t) + w^2 (c - x_0) t^2 / 2``, ``W`` the second integral of ``w``.
+    The sums are its least-squares normal equations, one set per coordinate; integrating
+    instead of differentiating keeps the marker noise out of them. They stop growing at a gap
+    (which ends the fit) and once the fit is no longer used.
+    """
+    h = state.harmonic
+    count, ended, start_evidence = h[..., 0], h[..., 1], h[..., 2]
+    per = h[..., 3:].unflatten(-1, (3, 14))  # per coordinate: x_0, last w, W', W, 6 + 3 + 1 sums
+    done = (ended > 0) | ((state.turns[..., 1] * state.turns[..., 2]) > 0) | (state.cycle[..., 3] > 0)
+    live = seen & ~done
+    started = (count > 0).unsqueeze(-1)
+    first_x = torch.where(started, per[..., 0], position)
+    w = position - first_x
+    dt = 1.0 / rate
+    integral = torch.where(started, per[..., 2] + (per[..., 1] + w) * (dt / 2), 0.0)
+    integral2 = torch.where(started, per[..., 3] + (per[..., 2] + integral) * (dt / 2), 0.0)
+    t = (count * dt).unsqueeze(-1).expand_as(w)
+    regressors = torch.stack([t, integral2, t * t / 2], -1)  # [..., 3, 3]
+    products = regressors[..., [0, 0, 0, 1, 1, 2]] * regressors[..., [0, 1, 2, 1, 2, 2]]
+    per = torch.cat([torch.stack([first_x, w, integral, integral2], -1), per[..., 4:10] + products,
+                     per[..., 10:13] + regressors * w.unsqueeze(-1), per[..., 13:] + (w * w).unsqueeze(-1)], -1)
+    start_evidence = torch.where(started[..., 0], start_evidence, state.evidence)
+    updated = torch.cat([torch.stack([count + 1, ended, start_evidence], -1), per.flatten(-2)], -1)
+    gap = ~seen & started[..., 0] & ~done  # the integrals cannot be carried across it
+    h = torch.cat([h[..., :1], torch.where(gap, 1.0, ended).unsqueeze(-1), h[..., 2:]], -1)
+    return torch.where(live.unsqueeze(-1), updated, h)
+
+
+def _det3(a, b, c) -> torch.Tensor:
+    """Determinant of the 3x3 matrices with columns ``a, b, c [..., 3]`` (no linalg: it exports)."""
+    return (a[..., 0] * (b[..., 1] * c[..., 2] - b[..., 2] * c[..., 1])
+            - b[..., 0] * (a[..., 1] * c[..., 2] - a[..., 2] * c[..., 1])
+            + c[..., 0] * (a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]))
+
+
+def harmonic_fit(state: FeatureState, running: torch.Tensor, rate: float,
+                 config: FeatureConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(weight ``[..., 1]``, centre ``[..., 3]``, squared angular frequency along the running
+    axis ``[..., 1]``) of the harmonic fits; ``running [..., 3]`` is the centre the running
+    statistics are taken around (:func:`running_centre`).
+
+    Before the first turning point the running mean is the mean of part of a stroke, and until
+    the second one (where :func:`half_cycle` takes over) of a stroke and a bit: off by up to an
+    amplitude. The centre of the oscillation fitted to each coordinate is known a tenth of a
+    second after the start on a near-harmonic stroke. A coordinate that is not one (its fit
+    leaves more than ``HARMONIC_RESIDUAL`` of the sum of squares unexplained, or its fitted
+    frequency is outside ``HARMONIC_BAND_HZ``) keeps the running centre, and the fitted centre
+    counts along the running axis only, so a coordinate that barely moves cannot move it. The
+    frequency is the fitted coordinates' (weighted by their share of the axis), 0 where they make
+    less than ``HARMONIC_AXIS_SHARE`` of it. Weight 1 after a buffer of up to ``MIN_EVIDENCE`` samples (0 from
+    ``HARMONIC_BUFFER_S``), from ``HARMONIC_MIN_SAMPLES`` samples after the start until the
+    second turning point, the first whole cycle, a gap or the end of the hand-over.
+    """
+    h = state.harmonic
+    per = h[..., 3:].unflatten(-1, (3, 14))
+    g, b = per[..., 4:10], per[..., 10:13]
+    col_t, col_w, col_q = g[..., [0, 1, 2]], g[..., [1, 3, 4]], g[..., [2, 4, 5]]
+    det = _det3(col_t, col_w, col_q)
+    # Cramer's rule: the coefficients of t, W, t^2 / 2 are (det_t, det_w, det_q) / det = (v_0, -w^2, w^2 (c - x_0))
+    det_t, det_w, det_q = _det3(b, col_w, col_q), _det3(col_t, b, col_q), _det3(col_t, col_w, b)
+    safe_det = torch.where(det == 0, torch.ones_like(det), det)
+    omega2 = -det_w / safe_det
+    unexplained = per[..., 13] - (det_t * b[..., 0] + det_w * b[..., 1] + det_q * b[..., 2]) / safe_det
+    low, high = (2 * math.pi * f for f in HARMONIC_BAND_HZ)
+    fitted = (omega2 > low**2) & (omega2 < high**2) & (det != 0) & (unexplained < HARMONIC_RESIDUAL * per[..., 13])
+    fitted_centre = torch.where(fitted, per[..., 0] - det_q / torch.where(fitted, det_w, torch.ones_like(det_w)), running)
+    centre = running + ((fitted_centre - running) * state.axis).sum(-1, keepdim=True) * state.axis
+    longest = HARMONIC_BUFFER_S * rate
+    short = ((longest - h[..., 2:3]) / (longest - MIN_EVIDENCE)).clamp(0.0, 1.0)
+    on = (h[..., :1] > HARMONIC_MIN_SAMPLES) & (h[..., 1:2] == 0) & (state.cycle[..., 3:] == 0)
+    on = on & (state.turns[..., 1:2] * state.turns[..., 2:3] == 0) & (state.evidence.unsqueeze(-1) < config.handover_s * rate)
+    share = state.axis**2 * fitted.to(state.axis.dtype)
+    along = share.sum(-1, keepdim=True)
+    omega2_axis = torch.where(along >= HARMONIC_AXIS_SHARE, (share * omega2).sum(-1, keepdim=True) / along.clamp(min=1e-12), 0.0)
+    return short * on.to(short.dtype), centre, omega2_axis
 
 
 CYCLE_LEVEL = 0.3  # half cycles are timed between crossings of +-0.3 amplitudes around the centre
@@ -373,6 +483,7 @@ def feature_step(
         extremes=state.extremes,
         turns=state.turns,
         since=state.since,
+        harmonic=state.harmonic,
     )
     if config.scale == "none":
         features = torch.cat([position, velocity], -1)
@@ -393,7 +504,15 @@ def feature_step(
         if _in_handover(state, rate, config):  # the whole-cycle centre only serves the hand-over
             for name, value in _whole_cycle(state, safe, seen, rate, config).items():
                 setattr(new_state, name, value)
-        offset = safe - running_centre(new_state, rate, config)
+        running = running_centre(new_state, rate, config)
+        offset = safe - running
+        # the features' position only: the running statistics keep their centre
+        fitting = config.harmonic_centre and _in_handover(state, rate, config)
+        feature_offset = offset
+        if fitting:
+            new_state.harmonic = _harmonic_sums(state, safe, seen, rate)
+            weight_fit, centre_fit, omega2_fit = harmonic_fit(new_state, running, rate, config)
+            feature_offset = offset - weight_fit * (centre_fit - running)
         mean_square = state.mean_square + seen_w[..., 0] * ((offset**2).sum(-1) - state.mean_square)
         velocity_square = state.velocity_square + valid_w * ((safe_velocity**2).sum(-1) - state.velocity_square)
         new_state.mean_square, new_state.velocity_square = mean_square, velocity_square
@@ -404,14 +523,19 @@ def feature_step(
             axis = orient_running_axis(axis / axis.norm(dim=-1, keepdim=True), state.frame)
             new_state.covariance, new_state.axis = covariance, axis
             to_running = rotation_onto_x(axis)
-            offset = (to_running @ offset.unsqueeze(-1)).squeeze(-1)
+            feature_offset = (to_running @ feature_offset.unsqueeze(-1)).squeeze(-1)
             velocity = (to_running @ velocity.unsqueeze(-1)).squeeze(-1)
         amplitude = torch.sqrt(2 * mean_square).unsqueeze(-1)
         if config.half_cycle_centre:
             weight_half, _, amplitude_half = half_cycle(new_state, rate)
             amplitude = amplitude + weight_half * (amplitude_half - amplitude)
+        if fitting:  # the fitted oscillation's amplitude, from the position and velocity along the axis
+            along, speed = feature_offset[..., :1], velocity[..., :1]
+            amplitude_fit = torch.sqrt(along * along + speed * speed / omega2_fit.clamp(min=1e-6))
+            amplitude = torch.where((weight_fit > 0) & (omega2_fit > 0),
+                                    amplitude + weight_fit * (amplitude_fit - amplitude), amplitude)
         velocity_amplitude = torch.sqrt(2 * velocity_square).unsqueeze(-1)
-        features = torch.cat([offset / amplitude, velocity / velocity_amplitude], -1)
+        features = torch.cat([feature_offset / amplitude, velocity / velocity_amplitude], -1)
     features = features.masked_fill(~valid.unsqueeze(-1), float("nan"))
     return features, valid, new_state
 
