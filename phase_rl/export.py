@@ -167,25 +167,37 @@ class OnnxStep(EagerStep):
 class StateLayout:
     """A :class:`StreamState` as one float32 row per trajectory, ``[N, S]``: each state tensor
     flattened (batch first), in :data:`STATE_NAMES` order, counts and flags as floats (exact
-    up to 2**24 samples, 46 h at 100 Hz). What the ``compile`` backend passes in and out
-    instead of 17 tensors: each tensor crossing a compiled graph's boundary costs about 1 us."""
+    up to 2**24 samples, 46 h at 100 Hz), float64 tensors (the harmonic fit's sums) as the
+    bits of two float32 each. What the ``compile`` backend passes in and out instead of 25
+    tensors: each tensor crossing a compiled graph's boundary costs about 1 us."""
 
     def __init__(self, template: StreamState):
         tensors = state_tensors(template)
         self.shapes = [t.shape[:_batch_dim(name)] + t.shape[_batch_dim(name) + 1 :] for name, t in zip(STATE_NAMES, tensors)]
         self.dtypes = [t.dtype for t in tensors]
-        self.sizes = [math.prod(shape) for shape in self.shapes]
+        self.sizes = [math.prod(shape) * (2 if dtype == torch.float64 else 1)
+                      for shape, dtype in zip(self.shapes, self.dtypes)]
 
     def pack(self, state: StreamState) -> torch.Tensor:
         rows = [t.movedim(_batch_dim(name), 0) for name, t in zip(STATE_NAMES, state_tensors(state))]
-        return torch.cat([t.reshape(t.shape[0], -1).to(DTYPE) for t in rows], 1)
+        return torch.cat([_as_float32(t.reshape(t.shape[0], -1)) for t in rows], 1)
 
     def unpack(self, packed: torch.Tensor) -> StreamState:
         chunks = packed.split(self.sizes, 1)
         return state_from_tensors(
-            chunk.reshape(packed.shape[0], *shape).movedim(0, _batch_dim(name)).to(dtype)
+            _from_float32(chunk, dtype).reshape(packed.shape[0], *shape).movedim(0, _batch_dim(name))
             for name, chunk, shape, dtype in zip(STATE_NAMES, chunks, self.shapes, self.dtypes)
         )
+
+
+def _as_float32(rows: torch.Tensor) -> torch.Tensor:
+    """``rows [N, k]`` as float32 columns: float64 as the bits of two float32 (exactly), others cast."""
+    return rows.contiguous().view(DTYPE) if rows.dtype == torch.float64 else rows.to(DTYPE)
+
+
+def _from_float32(columns: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """The inverse of :func:`_as_float32` for a tensor of ``dtype``."""
+    return columns.contiguous().view(torch.float64) if dtype == torch.float64 else columns.to(dtype)
 
 
 class PackedStep(torch.nn.Module):

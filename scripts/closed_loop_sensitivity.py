@@ -8,6 +8,7 @@ prints the trials' ⟨r⟩ and their mean when the agent sees
 * the true phases plus independent Gaussian noise of 0.02 / 0.06 / 0.1 rad;
 * the true phases plus 0.8 rad of noise over the first 0.5 / 1 s, then 0.06 rad;
 * the estimated phases, but the true ones over the first 2 / 5 s;
+* the estimated phases over the first 0.11 / 0.5 / 1 s (the hold, then the first estimates), then the true ones;
 * the true or the estimated phases, with its first 0.5 / 1 s of decisions held (Δω = 0).
 """
 
@@ -33,18 +34,19 @@ from phase_rl.trainers.dqn_eval import checkpoint_for, group_env_config, rollout
 
 
 class SeenPhase(Transform):
-    """``phase_seen``: ``phase`` plus N(0, sigma) noise, or ``phase_est`` after ``true_steps``;
-    ``sigma`` is ``early_sigma`` over the first ``early_steps``."""
+    """``phase_seen``: ``phase`` plus N(0, sigma) noise, or ``phase_est`` after ``true_steps`` or
+    before ``estimated_steps``; ``sigma`` is ``early_sigma`` over the first ``early_steps``."""
 
-    def __init__(self, sigma=0.0, early_sigma=0.0, early_steps=0, true_steps=None, seed=7):
+    def __init__(self, sigma=0.0, early_sigma=0.0, early_steps=0, true_steps=None, estimated_steps=0, seed=7):
         super().__init__(in_keys=["phase"], out_keys=["phase_seen"])
         self.sigma, self.early_sigma, self.early_steps, self.true_steps = sigma, early_sigma, early_steps, true_steps
+        self.estimated_steps = estimated_steps
         self.generator = torch.Generator().manual_seed(seed)
         self.t = 0
 
     def _call(self, tensordict: TensorDictBase) -> TensorDictBase:
         phase = tensordict.get("phase")
-        if self.true_steps is not None and self.t >= self.true_steps:
+        if (self.true_steps is not None and self.t >= self.true_steps) or self.t < self.estimated_steps:
             seen = tensordict.get("phase_est")
         else:
             sigma = self.early_sigma if self.t < self.early_steps else self.sigma
@@ -93,6 +95,8 @@ def main(overrides: list[str]) -> None:
     cases += [("estimated phases", "estimated_phase", None, 0)]
     cases += [(f"estimated, true over the first {s} s", "estimated_phase", SeenPhase(true_steps=steps(s)), 0)
               for s in (2.0, 5.0)]
+    cases += [(f"estimated over the first {s} s, then true", "estimated_phase", SeenPhase(estimated_steps=steps(s)), 0)
+              for s in (0.11, 0.5, 1.0)]
     cases += [(f"{chain.split('_')[0]}, first {s} s of decisions held", chain, None, steps(s))
               for chain in ("true_phase", "estimated_phase") for s in (0.5, 1.0)]
     for group in ecfg.groups:

@@ -1,12 +1,13 @@
 """Estimators on the one real recording in reach: the Vicon Nexus sample (HAN1, HAN2).
 
-    python scripts/real_sample.py [--checkpoint PATH ...] [--file CSV] [--buffers L ...]
+    python scripts/real_sample.py [--checkpoint PATH ...] [--file CSV] [--buffers L ...] [--window START END]
 
 The shipped LSTM (and each ``--checkpoint``) and the baselines, online, with a
 whole-trajectory calibration and with a 2 s buffer (l = 200; ``--buffers``, 0 for the whole
 trajectory, sets others), against the PCA + Hilbert
 labels of the recording itself. Scored from 2.5 to 5.5 s of the 6 s recording: the labels'
 edges and the buffer leave nothing else. Two markers over 3 s: a check against regressions.
+``--window 0 2.5`` scores the stream's start instead, against labels less certain there.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from phase_rl.signal.labels import phase_labels
 SAMPLE = Path(__file__).resolve().parents[1] / "tests" / "data" / "vicon_nexus_trajectories.csv"
 MARKERS = ("HAN1", "HAN2")
 BUFFERS = (0, 200)  # 0: calibrated on the whole trajectory
-SCORED = slice(250, 550)
+SCORED = (2.5, 5.5)  # seconds
 BASELINES = ("phase_portrait", "echt", "afo")
 
 
@@ -37,6 +38,8 @@ def main() -> None:
     parser.add_argument("--file", type=Path, default=SAMPLE, help="a Vicon Nexus CSV with HAN1 and HAN2")
     parser.add_argument("--buffers", nargs="+", type=int, default=list(BUFFERS),
                         help="calibration buffers l in samples (0: the whole trajectory)")
+    parser.add_argument("--window", nargs=2, type=float, default=list(SCORED), metavar=("START", "END"),
+                        help="the seconds scored")
     args = parser.parse_args()
     buffers = [l or None for l in args.buffers]
     torch.set_num_threads(1)
@@ -48,7 +51,8 @@ def main() -> None:
 
     def score(phases, labels) -> str:
         error = circular_error(torch.as_tensor(phases).double().reshape(-1), labels)
-        return f"{float(error[SCORED].nanmean()):.3f}"
+        start, end = (round(seconds * recordings[0][2]) for seconds in args.window)
+        return f"{float(error[start:end].nanmean()):.3f}"
 
     rows = {}
     for path in [None, *args.checkpoint]:

@@ -1,8 +1,10 @@
 """How well an estimator does at the start of a stream, where every online user begins.
 
     python scripts/stream_start_error.py [--checkpoint P ...] [--samples 3 20 200] [--seconds 15] [--figure PNG]
+        [--split val]
 
-On the test set of the default synthetic dataset (groups 4-6, participants never seen) each
+On the test set of the default synthetic dataset (groups 4-6, participants never seen; or
+``--split val``, the held-out trials of the training participants) each
 estimator runs from the start of each recording, calibrated on the first l samples, and is
 scored against the offline labels (of the whole recording) over the first ``--seconds``:
 mean circular error per second after the recording's start (from the first estimate at
@@ -81,12 +83,13 @@ def main() -> None:
     parser.add_argument("--samples", type=int, nargs="+", default=[3, 20, 200])
     parser.add_argument("--seconds", type=float, default=15.0)
     parser.add_argument("--figure", help="also save the error over time here (PNG)")
+    parser.add_argument("--split", default="test", choices=["val", "test"])
     args = parser.parse_args()
     torch.set_num_threads(1)
     data = OmegaConf.structured(DataConfig)
-    batch = LabelledBatch.from_trajectories(split_dataset(load_dataset(data), data.split)["test"])
+    batch = LabelledBatch.from_trajectories(split_dataset(load_dataset(data), data.split)[args.split])
     bins = " | ".join(f"{low}-{high} s" for low, high in BINS_S)
-    print(f"test set, {len(batch.names)} trajectories; error (rad) per span after the recording's start")
+    print(f"{args.split} set, {len(batch.names)} trajectories; error (rad) per span after the recording's start")
     print(f"| checkpoint | l | {bins} | turned by pi |")
     print("|" + " --- |" * (len(BINS_S) + 3))
     curves: dict = {samples: {} for samples in args.samples}

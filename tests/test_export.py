@@ -11,6 +11,7 @@ import torch
 from phase_rl.estimator import OnlinePhaseEstimator, calibrate, stream_phases
 from phase_rl.export import main
 from phase_rl.modules.estimator import TrainedEstimator
+from phase_rl.signal.features import MIN_EVIDENCE
 
 onnxruntime = pytest.importorskip("onnxruntime")
 
@@ -66,16 +67,17 @@ def onnx_export(tmp_path_factory):
     return path
 
 
-def _onnx_phases(path, calibrated: torch.Tensor, rotation: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+def _onnx_phases(path, calibrated: torch.Tensor, rotation: torch.Tensor,
+                 samples: int = CALIBRATION) -> tuple[np.ndarray, np.ndarray]:
     """Phases and measured flags ``[N, T]`` of the export at ``path``, run by onnxruntime as a
     foreign program runs it: the initial state from the JSON, the calibration's rotation and
-    the samples it was fitted on put in."""
+    the samples it was fitted on (at least ``MIN_EVIDENCE``, docs/export.md) put in."""
     spec = json.loads(path.with_name(path.name + ".json").read_text())
     session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     names = [i.name for i in session.get_inputs()]
     state = _initial_state(spec, calibrated.shape[0])
     state[names.index("state_frame") - 1] = rotation.numpy()  # the calibration's rotation
-    state[names.index("state_evidence") - 1][:] = CALIBRATION  # and the samples it was fitted on
+    state[names.index("state_evidence") - 1][:] = max(samples, MIN_EVIDENCE)  # and what its samples stand for
     phases, measured = [], []
     for t in range(calibrated.shape[1]):
         phase, flag, *state = session.run(None, dict(zip(names, [calibrated[:, t].numpy(), *state])))
@@ -104,10 +106,25 @@ def test_onnx_export_of_the_half_cycle_centre_gives_the_pytorch_phases(tmp_path,
     calibrated, rotation, _, _ = reference
     expected, _ = stream_phases(TrainedEstimator.load(checkpoint), calibrated.double(), rotation.double(), CALIBRATION)
     expected = expected.numpy()
-    estimator.config.features.half_cycle_centre = False
+    estimator.config.features.half_cycle_centre = estimator.config.features.harmonic_centre = False
     without, _ = stream_phases(estimator, calibrated.double(), rotation.double(), CALIBRATION)
     assert np.nanmax(np.abs(np.angle(np.exp(1j * (expected - without.numpy()))))) > 0.01  # the option acts here
     _assert_same_phases(_onnx_phases(path, calibrated, rotation)[0], expected)
+
+
+def test_onnx_export_of_the_harmonic_centre_gives_the_pytorch_phases(onnx_export, positions):
+    """After a 3-sample buffer the shipped network's harmonic fit acts (Cramer's rule, no
+    linalg), and the export run by onnxruntime gives its phases."""
+    calibrated, rotation = calibrate(torch.from_numpy(positions).transpose(0, 1), 3)
+    calibrated[:, :2] = float("nan")
+    calibrated, rotation = calibrated.float(), rotation.float()
+    estimator = TrainedEstimator.load()
+    assert estimator.config.features.harmonic_centre
+    expected, _ = stream_phases(estimator, calibrated.double(), rotation.double(), 3)
+    estimator.config.features.harmonic_centre = False
+    without, _ = stream_phases(estimator, calibrated.double(), rotation.double(), 3)
+    assert np.nanmax(np.abs(np.angle(np.exp(1j * (expected.numpy() - without.numpy()))))) > 0.1  # the fit acts here
+    _assert_same_phases(_onnx_phases(onnx_export, calibrated, rotation, samples=3)[0], expected.numpy())
 
 
 @pytest.mark.filterwarnings("ignore:`torch.jit.load` is deprecated")

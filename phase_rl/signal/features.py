@@ -141,7 +141,8 @@ class FeatureState:
     # samples seen, 1 once a gap ended them, the evidence before the first sample (what the
     # calibration stood for); then per coordinate the first sample, the last one less it, its first
     # and second integrals, and the normal equations (6 sums of regressor products, 3 of regressor x
-    # target, and the sum of the target's squares)
+    # target, and the sum of the target's squares); float64 whatever the state's dtype: the normal
+    # equations of t, W and t^2 / 2 are ill-conditioned, and in float32 the fit would be rounding
     harmonic: torch.Tensor
 
     @classmethod
@@ -173,7 +174,7 @@ class FeatureState:
             extremes=torch.zeros(*batch_shape, 10, dtype=dtype, device=device),
             turns=torch.zeros(*batch_shape, 3, dtype=dtype, device=device),
             since=torch.zeros(*batch_shape, 10, dtype=dtype, device=device),
-            harmonic=torch.zeros(*batch_shape, 45, dtype=dtype, device=device),
+            harmonic=torch.zeros(*batch_shape, 45, dtype=torch.float64, device=device),
         )
 
     def calibrated_by(self, rotation: torch.Tensor, samples) -> None:
@@ -286,17 +287,18 @@ HARMONIC_RESIDUAL = 1e-3  # a fit leaving more of the integrated stroke's sum of
 HARMONIC_AXIS_SHARE = 0.9  # the fitted amplitude needs fits of coordinates making this much of the running axis
 
 
-def _harmonic_sums(state: FeatureState, position: torch.Tensor, seen: torch.Tensor, rate: float) -> torch.Tensor:
+def _harmonic_sums(state: FeatureState, position: torch.Tensor, seen: torch.Tensor) -> torch.Tensor:
     """The harmonic fits' sums after ``position [..., 3]`` (``seen [...]``: measured).
 
     A harmonic oscillation about ``c`` obeys x'' = -w^2 (x - c); integrated twice from the
     stream's first sample, with w = x - x_0, it is linear in its unknowns:
     ``w(t) = v_0 t - w^2 W(t) + w^2 (c - x_0) t^2 / 2``, ``W`` the second integral of ``w``.
     The sums are its least-squares normal equations, one set per coordinate; integrating
-    instead of differentiating keeps the marker noise out of them. They stop growing at a gap
-    (which ends the fit) and once the fit is no longer used.
+    instead of differentiating keeps the marker noise out of them. Time is counted in samples,
+    so that every constant is exact in any precision (an export may hold Python floats in
+    float32). They stop growing at a gap (which ends the fit) and once the fit is no longer used.
     """
-    h = state.harmonic
+    h, position = state.harmonic, position.to(state.harmonic.dtype)
     count, ended, start_evidence = h[..., 0], h[..., 1], h[..., 2]
     per = h[..., 3:].unflatten(-1, (3, 14))  # per coordinate: x_0, last w, W', W, 6 + 3 + 1 sums
     done = (ended > 0) | ((state.turns[..., 1] * state.turns[..., 2]) > 0) | (state.cycle[..., 3] > 0)
@@ -304,15 +306,14 @@ def _harmonic_sums(state: FeatureState, position: torch.Tensor, seen: torch.Tens
     started = (count > 0).unsqueeze(-1)
     first_x = torch.where(started, per[..., 0], position)
     w = position - first_x
-    dt = 1.0 / rate
-    integral = torch.where(started, per[..., 2] + (per[..., 1] + w) * (dt / 2), 0.0)
-    integral2 = torch.where(started, per[..., 3] + (per[..., 2] + integral) * (dt / 2), 0.0)
-    t = (count * dt).unsqueeze(-1).expand_as(w)
+    integral = torch.where(started, per[..., 2] + (per[..., 1] + w) / 2, 0.0)
+    integral2 = torch.where(started, per[..., 3] + (per[..., 2] + integral) / 2, 0.0)
+    t = count.unsqueeze(-1).expand_as(w)
     regressors = torch.stack([t, integral2, t * t / 2], -1)  # [..., 3, 3]
     products = regressors[..., [0, 0, 0, 1, 1, 2]] * regressors[..., [0, 1, 2, 1, 2, 2]]
     per = torch.cat([torch.stack([first_x, w, integral, integral2], -1), per[..., 4:10] + products,
                      per[..., 10:13] + regressors * w.unsqueeze(-1), per[..., 13:] + (w * w).unsqueeze(-1)], -1)
-    start_evidence = torch.where(started[..., 0], start_evidence, state.evidence)
+    start_evidence = torch.where(started[..., 0], start_evidence, state.evidence.to(h.dtype))
     updated = torch.cat([torch.stack([count + 1, ended, start_evidence], -1), per.flatten(-2)], -1)
     gap = ~seen & started[..., 0] & ~done  # the integrals cannot be carried across it
     h = torch.cat([h[..., :1], torch.where(gap, 1.0, ended).unsqueeze(-1), h[..., 2:]], -1)
@@ -344,7 +345,7 @@ def harmonic_fit(state: FeatureState, running: torch.Tensor, rate: float,
     ``HARMONIC_BUFFER_S``), from ``HARMONIC_MIN_SAMPLES`` samples after the start until the
     second turning point, the first whole cycle, a gap or the end of the hand-over.
     """
-    h = state.harmonic
+    h, dtype = state.harmonic, running.dtype  # (the fit in float64, as its sums)
     per = h[..., 3:].unflatten(-1, (3, 14))
     g, b = per[..., 4:10], per[..., 10:13]
     col_t, col_w, col_q = g[..., [0, 1, 2]], g[..., [1, 3, 4]], g[..., [2, 4, 5]]
@@ -352,19 +353,21 @@ def harmonic_fit(state: FeatureState, running: torch.Tensor, rate: float,
     # Cramer's rule: the coefficients of t, W, t^2 / 2 are (det_t, det_w, det_q) / det = (v_0, -w^2, w^2 (c - x_0))
     det_t, det_w, det_q = _det3(b, col_w, col_q), _det3(col_t, b, col_q), _det3(col_t, col_w, b)
     safe_det = torch.where(det == 0, torch.ones_like(det), det)
-    omega2 = -det_w / safe_det
+    omega2 = -det_w / safe_det * (rate * rate)  # (rad / sample)^2 -> (rad / s)^2
     unexplained = per[..., 13] - (det_t * b[..., 0] + det_w * b[..., 1] + det_q * b[..., 2]) / safe_det
     low, high = (2 * math.pi * f for f in HARMONIC_BAND_HZ)
     fitted = (omega2 > low**2) & (omega2 < high**2) & (det != 0) & (unexplained < HARMONIC_RESIDUAL * per[..., 13])
-    fitted_centre = torch.where(fitted, per[..., 0] - det_q / torch.where(fitted, det_w, torch.ones_like(det_w)), running)
+    fitted_centre = per[..., 0] - det_q / torch.where(fitted, det_w, torch.ones_like(det_w))
+    fitted_centre = torch.where(fitted, fitted_centre.to(dtype), running)
     centre = running + ((fitted_centre - running) * state.axis).sum(-1, keepdim=True) * state.axis
     longest = HARMONIC_BUFFER_S * rate
-    short = ((longest - h[..., 2:3]) / (longest - MIN_EVIDENCE)).clamp(0.0, 1.0)
+    short = ((longest - h[..., 2:3].to(dtype)) / (longest - MIN_EVIDENCE)).clamp(0.0, 1.0)
     on = (h[..., :1] > HARMONIC_MIN_SAMPLES) & (h[..., 1:2] == 0) & (state.cycle[..., 3:] == 0)
     on = on & (state.turns[..., 1:2] * state.turns[..., 2:3] == 0) & (state.evidence.unsqueeze(-1) < config.handover_s * rate)
-    share = state.axis**2 * fitted.to(state.axis.dtype)
+    share = state.axis**2 * fitted.to(dtype)
     along = share.sum(-1, keepdim=True)
-    omega2_axis = torch.where(along >= HARMONIC_AXIS_SHARE, (share * omega2).sum(-1, keepdim=True) / along.clamp(min=1e-12), 0.0)
+    omega2_axis = (share * omega2.to(dtype)).sum(-1, keepdim=True) / along.clamp(min=1e-12)
+    omega2_axis = torch.where(along >= HARMONIC_AXIS_SHARE, omega2_axis, 0.0)
     return short * on.to(short.dtype), centre, omega2_axis
 
 
@@ -510,7 +513,7 @@ def feature_step(
         fitting = config.harmonic_centre and _in_handover(state, rate, config)
         feature_offset = offset
         if fitting:
-            new_state.harmonic = _harmonic_sums(state, safe, seen, rate)
+            new_state.harmonic = _harmonic_sums(state, safe, seen)
             weight_fit, centre_fit, omega2_fit = harmonic_fit(new_state, running, rate, config)
             feature_offset = offset - weight_fit * (centre_fit - running)
         mean_square = state.mean_square + seen_w[..., 0] * ((offset**2).sum(-1) - state.mean_square)
