@@ -704,6 +704,19 @@ class TestFeatures:
         with pytest.raises(PhaseRLError, match="model.features.harmonic_centre"):
             FeatureConfig(handover_s=20.0, harmonic_centre=True)  # half_cycle_centre: False
 
+    def test_skipping_the_harmonic_fit_where_it_cannot_act_changes_no_feature(self, monkeypatch):
+        """The eager step skips the fit once no entry can use it (past the second turn, or a
+        buffer of 0.3 s or more): the features are bit for bit those of the step that keeps it."""
+        stroke = torch.stack([self._ellipse(400, start_phase=p) for p in (-2.0, 1.0, 3.0)])
+        offset = stroke - stroke[:, :3].mean(1, keepdim=True)
+        frame = torch.eye(3, dtype=torch.float64).expand(3, 3, 3)
+        for samples in (3, 50):
+            skipped, _ = features_offline(offset, RATE, self.HARMONIC, frame, calibration_samples=samples)
+            with monkeypatch.context() as patch:
+                patch.setattr(features_module, "_fitting", lambda state, rate, config: config.harmonic_centre)
+                computed, _ = features_offline(offset, RATE, self.HARMONIC, frame, calibration_samples=samples)
+            torch.testing.assert_close(skipped, computed, rtol=0, atol=0, equal_nan=True)
+
     def test_skipping_the_whole_cycle_after_the_hand_over_changes_no_feature(self, monkeypatch):
         config = FeatureConfig(handover_s=4.0)  # evidence passes 400 samples two thirds through
         offset = calibrated_sine(600) - calibrated_sine(600)[:3].mean(0)

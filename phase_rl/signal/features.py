@@ -300,31 +300,25 @@ def _harmonic_sums(state: FeatureState, position: torch.Tensor, seen: torch.Tens
     """
     h, position = state.harmonic, position.to(state.harmonic.dtype)
     count, ended, start_evidence = h[..., 0], h[..., 1], h[..., 2]
-    per = h[..., 3:].unflatten(-1, (3, 14))  # per coordinate: x_0, last w, W', W, 6 + 3 + 1 sums
+    per = h[..., 3:].unflatten(-1, (3, 14))  # per coordinate: x_0, last w, its 1st and 2nd integrals, 10 sums
     done = (ended > 0) | ((state.turns[..., 1] * state.turns[..., 2]) > 0) | (state.cycle[..., 3] > 0)
     live = seen & ~done
-    started = (count > 0).unsqueeze(-1)
-    first_x = torch.where(started, per[..., 0], position)
+    started = count > 0
+    first_x = torch.where(started.unsqueeze(-1), per[..., 0], position)
     w = position - first_x
-    integral = torch.where(started, per[..., 2] + (per[..., 1] + w) / 2, 0.0)
-    integral2 = torch.where(started, per[..., 3] + (per[..., 2] + integral) / 2, 0.0)
+    # (at the first sample w, its last value and both integrals are 0, as the sums start)
+    integral = per[..., 2] + (per[..., 1] + w) / 2
+    integral2 = per[..., 3] + (per[..., 2] + integral) / 2
     t = count.unsqueeze(-1).expand_as(w)
-    regressors = torch.stack([t, integral2, t * t / 2], -1)  # [..., 3, 3]
-    products = regressors[..., [0, 0, 0, 1, 1, 2]] * regressors[..., [0, 1, 2, 1, 2, 2]]
-    per = torch.cat([torch.stack([first_x, w, integral, integral2], -1), per[..., 4:10] + products,
-                     per[..., 10:13] + regressors * w.unsqueeze(-1), per[..., 13:] + (w * w).unsqueeze(-1)], -1)
-    start_evidence = torch.where(started[..., 0], start_evidence, state.evidence.to(h.dtype))
+    q = t * t / 2
+    products = torch.stack([t * t, t * integral2, t * q, integral2 * integral2, integral2 * q, q * q,
+                            t * w, integral2 * w, q * w, w * w], -1)
+    per = torch.cat([torch.stack([first_x, w, integral, integral2], -1), per[..., 4:] + products], -1)
+    start_evidence = torch.where(started, start_evidence, state.evidence.to(h.dtype))
     updated = torch.cat([torch.stack([count + 1, ended, start_evidence], -1), per.flatten(-2)], -1)
-    gap = ~seen & started[..., 0] & ~done  # the integrals cannot be carried across it
+    gap = ~seen & started & ~done  # the integrals cannot be carried across it
     h = torch.cat([h[..., :1], torch.where(gap, 1.0, ended).unsqueeze(-1), h[..., 2:]], -1)
     return torch.where(live.unsqueeze(-1), updated, h)
-
-
-def _det3(a, b, c) -> torch.Tensor:
-    """Determinant of the 3x3 matrices with columns ``a, b, c [..., 3]`` (no linalg: it exports)."""
-    return (a[..., 0] * (b[..., 1] * c[..., 2] - b[..., 2] * c[..., 1])
-            - b[..., 0] * (a[..., 1] * c[..., 2] - a[..., 2] * c[..., 1])
-            + c[..., 0] * (a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]))
 
 
 def harmonic_fit(state: FeatureState, running: torch.Tensor, rate: float,
@@ -340,23 +334,26 @@ def harmonic_fit(state: FeatureState, running: torch.Tensor, rate: float,
     leaves more than ``HARMONIC_RESIDUAL`` of the sum of squares unexplained, or its fitted
     frequency is outside ``HARMONIC_BAND_HZ``) keeps the running centre, and the fitted centre
     counts along the running axis only, so a coordinate that barely moves cannot move it. The
-    frequency is the fitted coordinates' (weighted by their share of the axis), 0 where they make
-    less than ``HARMONIC_AXIS_SHARE`` of it. Weight 1 after a buffer of up to ``MIN_EVIDENCE`` samples (0 from
-    ``HARMONIC_BUFFER_S``), from ``HARMONIC_MIN_SAMPLES`` samples after the start until the
-    second turning point, the first whole cycle, a gap or the end of the hand-over.
+    frequency is the fitted coordinates' (weighted by their share of the axis), 0 where they
+    make less than ``HARMONIC_AXIS_SHARE`` of it. Weight 1 after a buffer of up to
+    ``MIN_EVIDENCE`` samples (0 from ``HARMONIC_BUFFER_S``), from ``HARMONIC_MIN_SAMPLES``
+    samples after the start until the second turning point, the first whole cycle, a gap or
+    the end of the hand-over.
     """
     h, dtype = state.harmonic, running.dtype  # (the fit in float64, as its sums)
     per = h[..., 3:].unflatten(-1, (3, 14))
-    g, b = per[..., 4:10], per[..., 10:13]
-    col_t, col_w, col_q = g[..., [0, 1, 2]], g[..., [1, 3, 4]], g[..., [2, 4, 5]]
-    det = _det3(col_t, col_w, col_q)
-    # Cramer's rule: the coefficients of t, W, t^2 / 2 are (det_t, det_w, det_q) / det = (v_0, -w^2, w^2 (c - x_0))
-    det_t, det_w, det_q = _det3(b, col_w, col_q), _det3(col_t, b, col_q), _det3(col_t, col_w, b)
+    # the symmetric normal matrix [[g0, g1, g2], [g1, g3, g4], [g2, g4, g5]] of t, W, t^2 / 2, solved
+    # with its adjugate (no linalg: it exports): the coefficients are (v_0, -w^2, w^2 (c - x_0))
+    g0, g1, g2, g3, g4, g5, b0, b1, b2, squares = per[..., 4:].unbind(-1)
+    a00, a01, a02 = g3 * g5 - g4 * g4, g2 * g4 - g1 * g5, g1 * g4 - g2 * g3
+    a11, a12, a22 = g0 * g5 - g2 * g2, g1 * g2 - g0 * g4, g0 * g3 - g1 * g1
+    det = g0 * a00 + g1 * a01 + g2 * a02
+    det_t, det_w, det_q = a00 * b0 + a01 * b1 + a02 * b2, a01 * b0 + a11 * b1 + a12 * b2, a02 * b0 + a12 * b1 + a22 * b2
     safe_det = torch.where(det == 0, torch.ones_like(det), det)
     omega2 = -det_w / safe_det * (rate * rate)  # (rad / sample)^2 -> (rad / s)^2
-    unexplained = per[..., 13] - (det_t * b[..., 0] + det_w * b[..., 1] + det_q * b[..., 2]) / safe_det
+    unexplained = squares - (det_t * b0 + det_w * b1 + det_q * b2) / safe_det
     low, high = (2 * math.pi * f for f in HARMONIC_BAND_HZ)
-    fitted = (omega2 > low**2) & (omega2 < high**2) & (det != 0) & (unexplained < HARMONIC_RESIDUAL * per[..., 13])
+    fitted = (omega2 > low**2) & (omega2 < high**2) & (det != 0) & (unexplained < HARMONIC_RESIDUAL * squares)
     fitted_centre = per[..., 0] - det_q / torch.where(fitted, det_w, torch.ones_like(det_w))
     fitted_centre = torch.where(fitted, fitted_centre.to(dtype), running)
     centre = running + ((fitted_centre - running) * state.axis).sum(-1, keepdim=True) * state.axis
@@ -388,6 +385,21 @@ def _in_handover(state: FeatureState, rate: float, config: FeatureConfig) -> boo
     if torch.jit.is_tracing() or torch.compiler.is_compiling() or torch.onnx.is_in_onnx_export():
         return True
     return bool((state.evidence < config.handover_s * rate).any())
+
+
+def _fitting(state: FeatureState, rate: float, config: FeatureConfig) -> bool:
+    """Whether any entry may still use the harmonic fit. Once none can (each has passed its
+    second turning point, its first whole cycle or a gap, or had a buffer of
+    ``HARMONIC_BUFFER_S`` or more) the eager step skips its sums and solve, whose weight would
+    be 0; a traced or compiled step keeps them (no data-dependent branch)."""
+    if not (config.harmonic_centre and _in_handover(state, rate, config)):
+        return False
+    if torch.jit.is_tracing() or torch.compiler.is_compiling() or torch.onnx.is_in_onnx_export():
+        return True
+    h = state.harmonic
+    start = torch.where(h[..., 0] > 0, h[..., 2], state.evidence.to(h.dtype))
+    done = (h[..., 1] > 0) | (state.turns[..., 1] * state.turns[..., 2] > 0) | (state.cycle[..., 3] > 0)
+    return bool((~done & (start < HARMONIC_BUFFER_S * rate)).any())
 
 
 def _whole_cycle(state: FeatureState, position: torch.Tensor, seen: torch.Tensor, rate: float,
@@ -510,7 +522,7 @@ def feature_step(
         running = running_centre(new_state, rate, config)
         offset = safe - running
         # the features' position only: the running statistics keep their centre
-        fitting = config.harmonic_centre and _in_handover(state, rate, config)
+        fitting = _fitting(state, rate, config)
         feature_offset = offset
         if fitting:
             new_state.harmonic = _harmonic_sums(state, safe, seen)
