@@ -287,6 +287,12 @@ HARMONIC_RESIDUAL = 1e-3  # a fit leaving more of the integrated stroke's sum of
 HARMONIC_AXIS_SHARE = 0.9  # the fitted amplitude needs fits of coordinates making this much of the running axis
 
 
+def _harmonic_over(state: FeatureState) -> torch.Tensor:
+    """``[...]``: the harmonic fit can no longer act (a gap ended it, or the second turning point
+    or the first whole cycle has come)."""
+    return (state.harmonic[..., 1] > 0) | (state.turns[..., 1] * state.turns[..., 2] > 0) | (state.cycle[..., 3] > 0)
+
+
 def _harmonic_sums(state: FeatureState, position: torch.Tensor, seen: torch.Tensor) -> torch.Tensor:
     """The harmonic fits' sums after ``position [..., 3]`` (``seen [...]``: measured).
 
@@ -301,7 +307,7 @@ def _harmonic_sums(state: FeatureState, position: torch.Tensor, seen: torch.Tens
     h, position = state.harmonic, position.to(state.harmonic.dtype)
     count, ended, start_evidence = h[..., 0], h[..., 1], h[..., 2]
     per = h[..., 3:].unflatten(-1, (3, 14))  # per coordinate: x_0, last w, its 1st and 2nd integrals, 10 sums
-    done = (ended > 0) | ((state.turns[..., 1] * state.turns[..., 2]) > 0) | (state.cycle[..., 3] > 0)
+    done = _harmonic_over(state)
     live = seen & ~done
     started = count > 0
     first_x = torch.where(started.unsqueeze(-1), per[..., 0], position)
@@ -359,13 +365,12 @@ def harmonic_fit(state: FeatureState, running: torch.Tensor, rate: float,
     centre = running + ((fitted_centre - running) * state.axis).sum(-1, keepdim=True) * state.axis
     longest = HARMONIC_BUFFER_S * rate
     short = ((longest - h[..., 2:3].to(dtype)) / (longest - MIN_EVIDENCE)).clamp(0.0, 1.0)
-    on = (h[..., :1] > HARMONIC_MIN_SAMPLES) & (h[..., 1:2] == 0) & (state.cycle[..., 3:] == 0)
-    on = on & (state.turns[..., 1:2] * state.turns[..., 2:3] == 0) & (state.evidence.unsqueeze(-1) < config.handover_s * rate)
+    on = (h[..., 0] > HARMONIC_MIN_SAMPLES) & ~_harmonic_over(state) & (state.evidence < config.handover_s * rate)
     share = state.axis**2 * fitted.to(dtype)
     along = share.sum(-1, keepdim=True)
     omega2_axis = (share * omega2.to(dtype)).sum(-1, keepdim=True) / along.clamp(min=1e-12)
     omega2_axis = torch.where(along >= HARMONIC_AXIS_SHARE, omega2_axis, 0.0)
-    return short * on.to(short.dtype), centre, omega2_axis
+    return short * on.unsqueeze(-1).to(short.dtype), centre, omega2_axis
 
 
 CYCLE_LEVEL = 0.3  # half cycles are timed between crossings of +-0.3 amplitudes around the centre
@@ -398,8 +403,7 @@ def _fitting(state: FeatureState, rate: float, config: FeatureConfig) -> bool:
         return True
     h = state.harmonic
     start = torch.where(h[..., 0] > 0, h[..., 2], state.evidence.to(h.dtype))
-    done = (h[..., 1] > 0) | (state.turns[..., 1] * state.turns[..., 2] > 0) | (state.cycle[..., 3] > 0)
-    return bool((~done & (start < HARMONIC_BUFFER_S * rate)).any())
+    return bool((~_harmonic_over(state) & (start < HARMONIC_BUFFER_S * rate)).any())
 
 
 def _whole_cycle(state: FeatureState, position: torch.Tensor, seen: torch.Tensor, rate: float,
