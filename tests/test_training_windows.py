@@ -94,7 +94,8 @@ def test_fine_tuning_may_change_the_features_and_saves_the_runs(tmp_path):
     the checkpoint it is served with."""
     shipped = TrainedEstimator.load()
     tuned = fine_tune(tmp_path, "trainer.supervised.lr=0.001", "model.features.whole_cycle_centre=true",
-                      "model.features.handover_s=null", "model.features.half_cycle_centre=false")
+                      "model.features.handover_s=null", "model.features.half_cycle_centre=false",
+                      "model.features.harmonic_centre=false")
     assert shipped.config.features.whole_cycle_centre is False
     assert tuned.config.features.whole_cycle_centre is True and tuned.config.features.handover_s is None
     assert network_of(tuned.config) == network_of(shipped.config)
