@@ -249,6 +249,12 @@ def running_centre(state: FeatureState, rate: float, config: FeatureConfig, with
     return base + weight * (state.cycle[..., :3] - base)
 
 
+def _short_buffer_weight(buffer_evidence: torch.Tensor, longest: float) -> torch.Tensor:
+    """1 after a calibration worth up to ``MIN_EVIDENCE`` samples, falling linearly to 0 at
+    ``longest`` samples: how much a first-cycle option stands in for the buffer's own mean."""
+    return ((longest - buffer_evidence) / (longest - MIN_EVIDENCE)).clamp(0.0, 1.0)
+
+
 def half_cycle(state: FeatureState, rate: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(weight ``[..., 1]``, centre ``[..., 3]``, amplitude ``[..., 1]``) of the half cycle
     between the first two turning points, the samples from the one extreme to the other.
@@ -261,8 +267,7 @@ def half_cycle(state: FeatureState, rate: float) -> tuple[torch.Tensor, torch.Te
     until the first whole cycle has been timed, and 0 before.
     """
     turned = state.turns[..., 1:2] * state.turns[..., 2:3] * (1.0 - state.cycle[..., 3:])
-    longest = HALF_CYCLE_BUFFER_S * rate
-    short = ((longest - state.extremes[..., 9:]) / (longest - MIN_EVIDENCE)).clamp(0.0, 1.0)
+    short = _short_buffer_weight(state.extremes[..., 9:], HALF_CYCLE_BUFFER_S * rate)
     highest, lowest = state.extremes[..., :3], state.extremes[..., 4:7]
     from_high, from_low = state.since[..., :5], state.since[..., 5:]
     high_first = from_high[..., 4:] >= from_low[..., 4:]
@@ -363,8 +368,7 @@ def harmonic_fit(state: FeatureState, running: torch.Tensor, rate: float,
     fitted_centre = per[..., 0] - det_q / torch.where(fitted, det_w, torch.ones_like(det_w))
     fitted_centre = torch.where(fitted, fitted_centre.to(dtype), running)
     centre = running + ((fitted_centre - running) * state.axis).sum(-1, keepdim=True) * state.axis
-    longest = HARMONIC_BUFFER_S * rate
-    short = ((longest - h[..., 2:3].to(dtype)) / (longest - MIN_EVIDENCE)).clamp(0.0, 1.0)
+    short = _short_buffer_weight(h[..., 2:3].to(dtype), HARMONIC_BUFFER_S * rate)
     on = (h[..., 0] > HARMONIC_MIN_SAMPLES) & ~_harmonic_over(state) & (state.evidence < config.handover_s * rate)
     share = state.axis**2 * fitted.to(dtype)
     along = share.sum(-1, keepdim=True)
