@@ -341,3 +341,25 @@ def test_holding_needs_a_zero_action():
     cfg = composed("+experiment=closed_loop", "env.actions=[-0.5,0.5]")
     with pytest.raises(PhaseRLError, match=r"env\.actions: holding the frequency needs a Δω = 0 action"):
         observation_transforms(with_transforms(cfg, SimpleNamespace(artifacts={}), cfg.env, "estimated_phase"))
+
+
+def test_paired_difference_sees_a_small_cost_that_the_trial_spread_hides():
+    """Trials spread by 0.1 while the estimated run costs each 0.01 ± 0.002: the independent
+    t-test cannot tell, the paired interval holds the cost and excludes 0."""
+    import scipy.stats
+
+    from phase_rl.trainers.closed_loop import closed_loop_table, paired_difference
+
+    generator = torch.Generator().manual_seed(0)
+    r_true = 0.6 + 0.1 * torch.randn(20, generator=generator, dtype=torch.float64)
+    r_est = r_true - 0.01 + 0.002 * torch.randn(20, generator=generator, dtype=torch.float64)
+    paired = paired_difference(r_true, r_est)
+    assert paired["low"] < -0.01 < paired["high"] < 0.0 and paired["p_value"] < 1e-6
+    assert paired["mean"] == pytest.approx(float((r_est - r_true).mean()))
+    assert scipy.stats.ttest_ind(r_true.numpy(), r_est.numpy()).pvalue > 0.5
+    for undefined in (paired_difference(r_true[:1], r_est[:1]), paired_difference(r_true, r_true - 0.01)):
+        assert math.isnan(undefined["low"]) and math.isnan(undefined["high"]) and math.isnan(undefined["p_value"])
+    entry = {"r_true_mean": 0.6, "r_true_std": 0.1, "r_est_mean": 0.59, "r_est_std": 0.1, "p_value": 0.8,
+             "r_difference": paired["mean"], "r_difference_ci95": [paired["low"], paired["high"]],
+             "phase_error_mean": 0.05, "phase_error_std": 0.01}
+    assert f"| {paired['mean']:+.4f} ({paired['low']:+.4f} to {paired['high']:+.4f}) |" in closed_loop_table({"group1": entry})

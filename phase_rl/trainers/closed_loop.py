@@ -3,13 +3,15 @@
 For each group, the trained DQN agent runs ``trials`` x ``duration_s`` on fixed seeds twice:
 once seeing the true phases of the simulation (``transforms=true_phase``), once seeing the
 phases the LSTM estimates online from synthetic 3-D motion (``transforms=estimated_phase``).
-Reported: <r> for both, Student's t-test for independent samples, and the phase error in
-the loop (the paper's mean Delta theta).
+Reported: <r> for both, Student's t-test for independent samples (the paper's), the phase
+error in the loop (the paper's mean Delta theta), and, since the two runs of a trial share
+its seed, the paired difference of <r> with its confidence interval (docs/results.md §3).
 """
 
 from __future__ import annotations
 
 import logging
+import math
 from pathlib import Path
 
 import scipy.stats
@@ -74,19 +76,22 @@ def run_closed_loop(cfg: DictConfig, run: Run) -> None:
         per_trial_error = torch.stack([error[i][valid[i]].mean() for i in range(error.shape[0])])
         true_summary, est_summary, error_summary = set_summary(r_true), set_summary(r_est), set_summary(per_trial_error)
         p_value = float(scipy.stats.ttest_ind(r_true.numpy(), r_est.numpy()).pvalue)
+        paired = paired_difference(r_true, r_est)
         results[group] = {
             "r_true_mean": true_summary["mean"], "r_true_std": true_summary["std"],
             "r_est_mean": est_summary["mean"], "r_est_std": est_summary["std"],
             "r_difference": est_summary["mean"] - true_summary["mean"],
             "p_value": p_value,
+            "r_difference_ci95": [paired["low"], paired["high"]], "p_value_paired": paired["p_value"],
             "phase_error_mean": error_summary["mean"], "phase_error_std": error_summary["std"],
             "r_true_trials": r_true.tolist(), "r_est_trials": r_est.tolist(),
         }
         traces[group] = (rollouts, int(group_env_config(cfg, group).controlled))
         log.info(
-            "closed loop %s: <r> true %.4f ± %.4f, estimated %.4f ± %.4f (p = %.3f), phase error %.4f rad",
+            "closed loop %s: <r> true %.4f ± %.4f, estimated %.4f ± %.4f (p = %.3f; paired difference %+.4f, "
+            "95 %% CI %+.4f to %+.4f), phase error %.4f rad",
             group, true_summary["mean"], true_summary["std"], est_summary["mean"], est_summary["std"],
-            p_value, error_summary["mean"],
+            p_value, paired["mean"], paired["low"], paired["high"], error_summary["mean"],
         )
     run.record({"groups": results, "closed_loop": {
         "trials": ecfg.trials, "duration_s": ecfg.duration_s, "seed": ecfg.seed,
@@ -99,18 +104,38 @@ def run_closed_loop(cfg: DictConfig, run: Run) -> None:
         plot_closed_loop(rollouts, group, controlled, float(cfg.env.dt), run.path("figures", f"closed_loop_{group}.png"))
 
 
+def paired_difference(r_true: torch.Tensor, r_est: torch.Tensor, confidence: float = 0.95) -> dict[str, float]:
+    """What the estimated phases cost, trial by trial: the mean of ``r_est - r_true`` [trials],
+    its ``confidence`` interval (``low``, ``high``) and the paired t-test's p (scipy.stats.ttest_rel).
+
+    The two runs of a trial share its seed, so their difference is free of the trial-to-trial
+    spread that the independent t-test carries. NaN where fewer than two trials, or differences
+    that are all the same, leave the interval undefined.
+    """
+    difference = (r_est - r_true).double()
+    mean = difference.mean().item() if difference.numel() else math.nan
+    if difference.numel() < 2 or bool((difference == difference[0]).all()):
+        return {"mean": mean, "low": math.nan, "high": math.nan, "p_value": math.nan}
+    test = scipy.stats.ttest_rel(r_est.numpy(), r_true.numpy())
+    interval = test.confidence_interval(confidence)
+    return {"mean": mean, "low": float(interval.low), "high": float(interval.high), "p_value": float(test.pvalue)}
+
+
 def closed_loop_table(results: dict) -> str:
     lines = [
-        "| group | paper <r> true vs est | <r> true | <r> estimated | p (t-test) | paper phase error | phase error (rad) |",
-        "| --- | --- | --- | --- | --- | --- | --- |",
+        "| group | paper <r> true vs est | <r> true | <r> estimated | p (t-test) | paired difference (95 % CI) "
+        "| paper phase error | phase error (rad) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for group, entry in results.items():
         paper = PAPER.get(group, {})
         paper_r = f"{paper['r_true']:.4f} vs {paper['r_est']:.4f}" if paper else "—"
         paper_e = f"{paper['phase_error']:.4f}" if paper else "—"
+        low, high = entry["r_difference_ci95"]
         lines.append(
             f"| {group} | {paper_r} | {entry['r_true_mean']:.4f} ± {entry['r_true_std']:.4f} "
-            f"| {entry['r_est_mean']:.4f} ± {entry['r_est_std']:.4f} | {entry['p_value']:.3f} | {paper_e} "
+            f"| {entry['r_est_mean']:.4f} ± {entry['r_est_std']:.4f} | {entry['p_value']:.3f} "
+            f"| {entry['r_difference']:+.4f} ({low:+.4f} to {high:+.4f}) | {paper_e} "
             f"| {entry['phase_error_mean']:.4f} ± {entry['phase_error_std']:.4f} |"
         )
     return "\n".join(lines) + "\n"
