@@ -4,8 +4,9 @@
 
 Runs the estimated-phase rollouts of ``+experiment=closed_loop`` (the shipped DQN agents,
 5 trials x 30 s, seed 1000) and prints, per group, the mean estimation error of each
-oscillator (the agent's last), of the first 5 s and of the rest, and its course over the
-first 10 s in 0.5 s bins.
+oscillator (the agent's last), of the first 5 s and of the rest, its course over the
+first 10 s in 0.5 s bins, and the agent's own oscillator's error after 5 s by the frequency
+the agent gives it (the share of the time in each 1 rad/s bin, and the error there).
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import phase_rl.config  # noqa: F401 (registers the config schema)
 from phase_rl.signal.circular import circular_error
 from phase_rl.train import CONF_DIR
 from phase_rl.trainers.closed_loop import group_rollouts
+from phase_rl.trainers.dqn_eval import group_env_config
 
 RATE = 100
 
@@ -38,6 +40,15 @@ def main(overrides: list[str]) -> None:
               f"first 5 s {float(error[:, :start].nanmean()):.3f}, after {float(error[:, start:].nanmean()):.3f} rad")
         course = [round(float(error[:, t : t + RATE // 2].nanmean()), 3) for t in range(0, 10 * RATE, RATE // 2)]
         print(f"  first 10 s, per 0.5 s: {course}")
+        controlled = int(group_env_config(cfg, group).controlled)
+        agent_error = error[:, start:, controlled].flatten()
+        omega = steps["omega"][:, start:, controlled].flatten()
+        bins = []
+        for low in range(0, 9):
+            inside = (omega >= low) & (omega < low + 1)
+            if inside.any():
+                bins.append(f"{low}-{low + 1}: {float(inside.double().mean()):.3f} / {float(agent_error[inside].nanmean()):.3f}")
+        print(f"  agent's own oscillator after 5 s, by its frequency (rad/s: time share / error): {'; '.join(bins)}")
 
 
 if __name__ == "__main__":
