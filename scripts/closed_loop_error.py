@@ -6,7 +6,9 @@ Runs the estimated-phase rollouts of ``+experiment=closed_loop`` (the shipped DQ
 5 trials x 30 s, seed 1000) and prints, per group, the mean estimation error of each
 oscillator (the agent's last), of the first 5 s and of the rest, its course over the
 first 10 s in 0.5 s bins, and the agent's own oscillator's error after 5 s by the frequency
-the agent gives it (the share of the time in each 1 rad/s bin, and the error there).
+the agent gives it (the share of the time in each 1 rad/s bin, and the error there). Last,
+after 5 s, how far the offline ground truth of each synthetic motion (centre, PCA, Hilbert:
+``phase_labels``, as the estimator's training labels) is itself from the oscillator's phase.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from hydra import compose, initialize_config_dir
 
 import phase_rl.config  # noqa: F401 (registers the config schema)
 from phase_rl.signal.circular import circular_error
+from phase_rl.signal.labels import phase_labels
 from phase_rl.train import CONF_DIR
 from phase_rl.trainers.closed_loop import group_rollouts
 from phase_rl.trainers.dqn_eval import group_env_config
@@ -49,6 +52,10 @@ def main(overrides: list[str]) -> None:
             if inside.any():
                 bins.append(f"{low}-{low + 1}: {float(inside.double().mean()):.3f} / {float(agent_error[inside].nanmean()):.3f}")
         print(f"  agent's own oscillator after 5 s, by its frequency (rad/s: time share / error): {'; '.join(bins)}")
+        labels = phase_labels(steps["position"].double().transpose(1, 2), RATE).transpose(1, 2)  # [trials, T, M]
+        label_error = circular_error(labels, steps["phase"].double())[:, start:-RATE]
+        print(f"  offline labels of the motion against the phase, after 5 s, per oscillator: "
+              f"{[round(float(e), 3) for e in label_error.mean((0, 1))]}")
 
 
 if __name__ == "__main__":

@@ -8,7 +8,9 @@ first l samples, with its angular frequency
 * constant at 4.3 rad/s (group 1's oscillators);
 * stepping from 4.3 to 5.3 or to 3.3 rad/s at 10 s (the error before and in bins after);
 * a random walk of steps of -0.5, 0 or +0.5 rad/s every 0.1 s within 3-6 rad/s (four seeds),
-  as the DQN agent moves its own oscillator; scored from 5 s.
+  as the DQN agent moves its own oscillator; scored from 5 s, with the error of the offline
+  labels of the same motion (centre, PCA, Hilbert: what the estimator is trained to give)
+  beside it.
 """
 
 from __future__ import annotations
@@ -22,20 +24,23 @@ from ellipse_error import AXES_M, NOISE_M, RATE
 from phase_rl.estimator import estimate_offline
 from phase_rl.modules.estimator import TrainedEstimator
 from phase_rl.signal.circular import circular_error
+from phase_rl.signal.labels import phase_labels
 
 SAMPLES = 3000
 STEP_AT = 1000
-BINS_S = [(-0.3, 0.0), (0.0, 0.5), (0.5, 1.0), (1.0, 2.0), (2.0, 4.0), (4.0, 7.0), (7.0, 15.0)]
+BINS_S = [(-1.5, 0.0), (0.0, 0.5), (0.5, 1.0), (1.0, 2.0), (2.0, 4.0), (4.0, 7.0), (7.0, 15.0)]
 
 
-def ellipse_error(estimator: TrainedEstimator, omega: torch.Tensor, samples: int, seed: int = 0) -> torch.Tensor:
-    """Error ``[F, T]`` of the estimate of ellipses whose angular frequency is ``omega [F, T]`` (rad/s)."""
+def ellipse_error(estimator: TrainedEstimator, omega: torch.Tensor, samples: int, seed: int = 0):
+    """Errors ``[F, T]`` of the estimate and of the offline labels of ellipses whose angular
+    frequency is ``omega [F, T]`` (rad/s)."""
     generator = torch.Generator().manual_seed(seed)
     theta = torch.cumsum(omega / RATE, -1)
     clean = torch.stack([AXES_M[0] * torch.cos(theta), AXES_M[1] * torch.sin(theta), torch.zeros_like(theta)], -1)
     positions = clean + NOISE_M * torch.randn(clean.shape, generator=generator, dtype=torch.float64)
     phases, _ = estimate_offline(estimator, positions, samples)
-    return circular_error(phases.double(), torch.atan2(torch.sin(theta), torch.cos(theta)))
+    truth = torch.atan2(torch.sin(theta), torch.cos(theta))
+    return circular_error(phases.double(), truth), circular_error(phase_labels(positions, RATE), truth)
 
 
 def random_walk(seeds: int, low: float = 3.0, high: float = 6.0, start: float = 4.3) -> torch.Tensor:
@@ -59,16 +64,17 @@ def main() -> None:
     estimator = TrainedEstimator.load(args.checkpoint)
     omega = torch.full((3, SAMPLES), 4.3, dtype=torch.float64)
     omega[1, STEP_AT:], omega[2, STEP_AT:] = 5.3, 3.3
-    error = ellipse_error(estimator, omega, args.samples)
+    error, _ = ellipse_error(estimator, omega, args.samples)
     bins = " | ".join(f"{a:+.1f} to {b:.1f} s" for a, b in BINS_S)
     print(f"| tempo (rad/s) | {bins} |")
     print("| --- |" + " --- |" * len(BINS_S))
     for row, name in enumerate(["4.3", "4.3 → 5.3 at 10 s", "4.3 → 3.3 at 10 s"]):
         values = [float(error[row, STEP_AT + int(a * RATE) : STEP_AT + int(b * RATE)].mean()) for a, b in BINS_S]
         print(f"| {name} | " + " | ".join(f"{v:.3f}" for v in values) + " |")
-    walk = ellipse_error(estimator, random_walk(4), args.samples)
-    print(f"random walk of ±0.5 rad/s steps every 0.1 s, 3-6 rad/s, from 5 s: {float(walk[:, 500:].mean()):.4f} rad "
-          f"(constant 4.3 rad/s: {float(error[0, 500:].mean()):.4f})")
+    walk, labels = ellipse_error(estimator, random_walk(4), args.samples)
+    scored = slice(500, -int(RATE))  # (the labels' last second is at their Hilbert edge)
+    print(f"random walk of ±0.5 rad/s steps every 0.1 s, 3-6 rad/s, from 5 s: {float(walk[:, scored].mean()):.4f} rad "
+          f"(constant 4.3 rad/s: {float(error[0, scored].mean()):.4f}); its offline labels: {float(labels[:, scored].mean()):.4f}")
 
 
 if __name__ == "__main__":
