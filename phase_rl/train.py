@@ -49,6 +49,7 @@ def run_stages(cfg: DictConfig, run_dir: Path) -> Run:
     stages = [resolve_stage(name) for name in cfg.stages]
     OmegaConf.to_object(cfg.model)  # the schemas' own checks, before anything is written
     OmegaConf.to_object(cfg.trainer)
+    OmegaConf.to_object(cfg.transforms)
     if "estimator" in cfg.stages and cfg.trainer.supervised.init_checkpoint is not None:
         from phase_rl.trainers.supervised import fine_tuning_parent
 

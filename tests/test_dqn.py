@@ -332,6 +332,21 @@ def test_estimated_chains_hold_the_agent_until_observed_unless_told_not_to(hold)
             assert cfg.env.actions[holds[0].hold] == 0.0 and holds[0].valid_key == "phase_est_valid"
 
 
+@pytest.mark.parametrize("agent_phase, key", [("estimated", None), ("known", "phase")])
+def test_estimated_chains_read_the_agents_own_phase_as_configured(agent_phase, key):
+    from types import SimpleNamespace
+
+    from phase_rl.envs.kuramoto import observation_transforms
+    from phase_rl.trainers.closed_loop import with_transforms
+    from phase_rl.transforms.sync_observation import SyncObservation
+
+    cfg = composed("+experiment=closed_loop", f"transforms.agent_phase={agent_phase}")
+    run = SimpleNamespace(artifacts={})
+    for chain, expected in (("estimated_phase", key), ("true_phase", None)):
+        sync = [t for t in observation_transforms(with_transforms(cfg, run, cfg.env, chain)) if isinstance(t, SyncObservation)]
+        assert len(sync) == 1 and sync[0].agent_phase_key == expected
+
+
 def test_holding_needs_a_zero_action():
     from types import SimpleNamespace
 

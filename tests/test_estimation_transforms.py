@@ -17,13 +17,13 @@ GROUP1 = dict(natural_frequencies=[4.2568, 4.3143, 4.6691, 4.2951, 4.3623, 2.943
 ALPHA, BETA = torch.tensor([0.0, 0.0, 1.2]), torch.tensor([0.15, 0.03, 0.0])
 
 
-def chain_env(batch, estimator, samples=3, backend="torch"):
+def chain_env(batch, estimator, samples=3, backend="torch", agent_phase_key=None):
     base = KuramotoEnv(batch_size=[batch], seed=3, **GROUP1)
     chain = Compose(
         MotionSynthesis(ALPHA, BETA, noise_m=0.001, seed=1),
         CalibrationBuffer(samples),
         PhaseEstimator(estimator, samples, backend=backend),
-        SyncObservation(phase_key="phase_est"),
+        SyncObservation(phase_key="phase_est", agent_phase_key=agent_phase_key),
     )
     return TransformedEnv(base, chain)
 
@@ -36,6 +36,7 @@ def sequence(td, key):
 def test_specs_of_the_full_chain():
     for batch in (1, 4):
         check_env_specs(chain_env(batch, untrained()))
+        check_env_specs(chain_env(batch, untrained(), agent_phase_key="phase"))
         with_hold = chain_env(batch, untrained())
         with_hold.append_transform(HoldUntilObserved(hold=5))
         check_env_specs(with_hold)
@@ -112,15 +113,28 @@ def test_motion_synthesis_follows_the_reference_shape():
     assert circular_error(recovered, phase).max() < 1e-5
 
 
-@pytest.mark.parametrize("hold", [False, True])
-def test_compiled_decision_decides_as_the_chain_and_the_actor(hold):
+def test_a_known_agent_phase_replaces_only_the_agents_estimate_in_the_observation():
+    """transforms.agent_phase=known: θ_a is the env's, the others' are estimated; the estimates
+    themselves (and so the phase error of every oscillator) are the same as without it."""
+    from phase_rl.transforms.sync_observation import sync_observation
+
+    estimated, known = (chain_env(2, untrained(), agent_phase_key=key).rollout(40) for key in (None, "phase"))
+    torch.testing.assert_close(known["next", "phase_est"], estimated["next", "phase_est"], atol=0, rtol=0)
+    phase, phase_est, omega = known["next", "phase"], known["next", "phase_est"], known["next", "omega"]
+    mixed = torch.cat([phase_est[..., :-1], phase[..., -1:].to(phase_est.dtype)], -1)
+    torch.testing.assert_close(known["next", "observation"], sync_observation(mixed, omega, -1), atol=1e-6, rtol=0)
+    assert not torch.allclose(known["next", "observation"][:, 20:], estimated["next", "observation"][:, 20:])
+
+
+@pytest.mark.parametrize("hold, agent_phase_key", [(False, None), (True, None), (True, "phase")])
+def test_compiled_decision_decides_as_the_chain_and_the_actor(hold, agent_phase_key):
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     from phase_rl.modules.qnet import load_agent, shipped_checkpoint
     from phase_rl.transforms.decision import CompiledDecision
 
     actor = load_agent(shipped_checkpoint("group1"))
-    chained, fused = chain_env(2, untrained(), backend="compile"), chain_env(2, untrained(), backend="compile")
+    chained, fused = (chain_env(2, untrained(), backend="compile", agent_phase_key=agent_phase_key) for _ in range(2))
     if hold:
         for env in (chained, fused):
             env.append_transform(HoldUntilObserved(hold=5))

@@ -332,8 +332,10 @@ def observation_transforms(cfg: DictConfig) -> list:
     true, MotionSynthesis -> CalibrationBuffer -> PhaseEstimator are inserted here, before
     SyncObservation, and SyncObservation reads ``cfg.transforms.phase_key``
     (``phase_est``) instead of the true ``phase``; ``HoldUntilObserved`` then holds the
-    agent's frequency until every oscillator has an estimate (``transforms.hold_until_observed``).
+    agent's frequency until every oscillator has an estimate (``transforms.hold_until_observed``);
+    with ``transforms.agent_phase=known`` SyncObservation takes the agent's own phase from ``phase``.
     """
+    from phase_rl.transforms.config import check_agent_phase
     from phase_rl.transforms.sync_observation import SyncObservation
 
     transforms: list = []
@@ -342,7 +344,10 @@ def observation_transforms(cfg: DictConfig) -> list:
 
         transforms += estimation_transforms(cfg)
     estimator = transforms[-1] if transforms else None  # PhaseEstimator: (phase_est, phase_est_valid)
-    transforms.append(SyncObservation(phase_key=cfg.transforms.phase_key, controlled=int(cfg.env.controlled)))
+    check_agent_phase(cfg.transforms.agent_phase)
+    known = estimator is not None and cfg.transforms.agent_phase == "known"
+    transforms.append(SyncObservation(phase_key=cfg.transforms.phase_key, controlled=int(cfg.env.controlled),
+                                      agent_phase_key="phase" if known else None))
     if estimator is not None and cfg.transforms.hold_until_observed:
         from phase_rl.transforms.hold import HoldUntilObserved
 

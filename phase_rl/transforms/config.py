@@ -4,6 +4,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from phase_rl.errors import PhaseRLError
+
+AGENT_PHASES = ("estimated", "known")
+
+
+def check_agent_phase(value: str) -> None:
+    """``transforms.agent_phase`` is one of AGENT_PHASES (a one-line error otherwise)."""
+    if value not in AGENT_PHASES:
+        raise PhaseRLError(f"transforms.agent_phase: must be one of {list(AGENT_PHASES)}, got {value!r}")
+
 
 @dataclass
 class MotionConfig:
@@ -26,3 +36,10 @@ class TransformsConfig:
     # estimated chains: the agent's frequency is held until every oscillator has an estimate
     # (phase_rl/transforms/hold.py); false: it acts on the placeholder 0 of the warm-up
     hold_until_observed: bool = True
+    # estimated chains: the agent's own phase is "estimated" from its motion like the others'
+    # (the paper's closed loop, the default) or "known", read from the env as a virtual agent
+    # knows its own phase (docs/decisions.md, "The agent's own phase")
+    agent_phase: str = "estimated"
+
+    def __post_init__(self) -> None:
+        check_agent_phase(self.agent_phase)

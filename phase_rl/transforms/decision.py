@@ -33,11 +33,13 @@ from phase_rl.transforms.sync_observation import SyncObservation, sync_observati
 class DecisionGraph(torch.nn.Module):
     """``(phase, omega [B, M], noise [B, M, 3], centre [B, M, 3], rotation [B, M, 3, 3], state
     [B M, S]) -> (action [B], observation [B, 3], state)``, every buffer full; ``noise`` is the
-    synthesis's standard-normal draw; ``hold``: the action of an env not yet observed (None: none)."""
+    synthesis's standard-normal draw; ``hold``: the action of an env not yet observed (None: none);
+    ``agent_phase_known``: the agent's own phase in the observation is ``phase``'s."""
 
     def __init__(self, synthesis: MotionSynthesis, estimator: TrainedEstimator, layout: StateLayout,
-                 qnet: torch.nn.Module, controlled: int, hold: int | None = None):
+                 qnet: torch.nn.Module, controlled: int, hold: int | None = None, agent_phase_known: bool = False):
         super().__init__()
+        self.agent_phase_known = agent_phase_known
         self.register_buffer("alpha", synthesis.alpha.clone())
         self.register_buffer("beta", synthesis.beta.clone())
         self.noise_m = synthesis.noise_m
@@ -54,7 +56,8 @@ class DecisionGraph(torch.nn.Module):
         phase_est = phase_est.reshape(phase.shape)
         observed = torch.isfinite(phase_est).all(-1)
         phase_est = torch.nan_to_num(phase_est, nan=0.0)  # PhaseEstimator
-        observation = sync_observation(phase_est, omega, self.controlled)  # SyncObservation
+        observation = sync_observation(phase_est, omega, self.controlled,
+                                       phase if self.agent_phase_known else None)  # SyncObservation
         action = self.qnet(observation).argmax(-1)  # QValueActor, categorical
         if self.hold is not None:  # HoldUntilObserved
             action = torch.where(observed, action, torch.full_like(action, self.hold))
@@ -82,10 +85,14 @@ class CompiledDecision:
             raise PhaseRLError("CompiledDecision: needs transforms.backend=compile (the estimator's packed state)")
         if self.sync.phase_key != self.estimation.out_keys[0] or actor.in_keys != [self.sync.out_key]:
             raise PhaseRLError("CompiledDecision: the actor must read the sync observation of phase_est")
+        if self.sync.agent_phase_key not in (None, self.synthesis.in_keys[0]):
+            raise PhaseRLError(f"CompiledDecision: the agent's own phase must be estimated or the env's "
+                               f"{self.synthesis.in_keys[0]!r}, got {self.sync.agent_phase_key!r}")
         self.env, self.actor = env, actor
         self.graph = DecisionGraph(self.synthesis, self.estimation.estimator, self.estimation.step.layout,
                                    actor[0].module, self.sync.controlled,
-                                   None if self.hold is None else self.hold.hold).eval()
+                                   None if self.hold is None else self.hold.hold,
+                                   self.sync.agent_phase_key is not None).eval()
         self._compiled: dict[tuple, object] = {}
         self.observation: torch.Tensor | None = None  # the agent's last observation [B, 3], for logging
 

@@ -3,7 +3,9 @@
     q = mean_{j ≠ a} exp(j(θ_a − θ_j))
 
 arg q > 0: the agent leads the others' mean field; 1 − |q| is 0 when the others are all
-at one phase. The phases come from one key (``phase`` true, ``phase_est`` estimated).
+at one phase. The phases come from one key (``phase`` true, ``phase_est`` estimated); the
+agent's own θ_a may come from another (``agent_phase_key="phase"``: a virtual agent knows its
+own phase, and only the others' are estimated; docs/decisions.md).
 """
 
 from __future__ import annotations
@@ -27,15 +29,20 @@ def sync_state(phase: torch.Tensor, controlled: int) -> tuple[torch.Tensor, torc
     return torch.atan2(imag, real), torch.sqrt(mean_cos**2 + mean_sin**2)
 
 
-def sync_observation(phase: torch.Tensor, omega: torch.Tensor, controlled: int) -> torch.Tensor:
-    """The observation [..., 3] = (arg q, 1 − |q|, ω_a)."""
+def sync_observation(phase: torch.Tensor, omega: torch.Tensor, controlled: int,
+                     agent_phase: torch.Tensor | None = None) -> torch.Tensor:
+    """The observation [..., 3] = (arg q, 1 − |q|, ω_a); θ_a from ``agent_phase [..., M]`` if given."""
+    if agent_phase is not None:
+        a = controlled % phase.shape[-1]
+        phase = torch.cat([phase[..., :a], agent_phase[..., a : a + 1].to(phase.dtype), phase[..., a + 1 :]], -1)
     angle, modulus = sync_state(phase, controlled)
     agent_omega = omega[..., controlled % omega.shape[-1]]
     return torch.stack([angle, 1.0 - modulus, agent_omega.to(angle.dtype)], dim=-1)
 
 
 class SyncObservation(Transform):
-    """Writes ``observation`` [B, 3] from ``phase_key`` [B, M] and ``omega_key`` [B, M].
+    """Writes ``observation`` [B, 3] from ``phase_key`` [B, M] and ``omega_key`` [B, M]
+    (and the agent's own phase from ``agent_phase_key`` [B, M], if given).
 
     Stateless, so on reset it computes the observation of every env of the batch (the
     reset merge of torchrl keeps the old values of the envs that were not reset).
@@ -47,9 +54,12 @@ class SyncObservation(Transform):
         controlled: int = -1,
         omega_key: str = "omega",
         out_key: str = "observation",
+        agent_phase_key: str | None = None,
     ):
-        super().__init__(in_keys=[phase_key, omega_key], out_keys=[out_key])
+        in_keys = [phase_key, omega_key] + ([agent_phase_key] if agent_phase_key else [])
+        super().__init__(in_keys=in_keys, out_keys=[out_key])
         self.phase_key = phase_key
+        self.agent_phase_key = agent_phase_key
         self.omega_key = omega_key
         self.out_key = out_key
         self.controlled = controlled
@@ -57,7 +67,8 @@ class SyncObservation(Transform):
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         phase = next_tensordict.get(self.phase_key)
         omega = next_tensordict.get(self.omega_key)
-        next_tensordict.set(self.out_key, sync_observation(phase, omega, self.controlled))
+        agent_phase = next_tensordict.get(self.agent_phase_key) if self.agent_phase_key else None
+        next_tensordict.set(self.out_key, sync_observation(phase, omega, self.controlled, agent_phase))
         return next_tensordict
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
