@@ -7,8 +7,10 @@ Runs the estimated-phase rollouts of ``+experiment=closed_loop`` (the shipped DQ
 oscillator (the agent's last), of the first 5 s and of the rest, its course over the
 first 10 s in 0.5 s bins, and the agent's own oscillator's error after 5 s by the frequency
 the agent gives it (the share of the time in each 1 rad/s bin, and the error there). Last,
-after 5 s, how far the offline ground truth of each synthetic motion (centre, PCA, Hilbert:
-``phase_labels``, as the estimator's training labels) is itself from the oscillator's phase.
+from 5 s to 1 s before the end, per oscillator: the estimate's error, how far the offline
+ground truth of its synthetic motion (centre, PCA, Hilbert: ``phase_labels``, as the
+estimator's training labels) is itself from the oscillator's phase, and the estimate's
+distance to that ground truth.
 """
 
 from __future__ import annotations
@@ -53,9 +55,12 @@ def main(overrides: list[str]) -> None:
                 bins.append(f"{low}-{low + 1}: {float(inside.double().mean()):.3f} / {float(agent_error[inside].nanmean()):.3f}")
         print(f"  agent's own oscillator after 5 s, by its frequency (rad/s: time share / error): {'; '.join(bins)}")
         labels = phase_labels(steps["position"].double().transpose(1, 2), RATE).transpose(1, 2)  # [trials, T, M]
-        label_error = circular_error(labels, steps["phase"].double())[:, start:-RATE]
-        print(f"  offline labels of the motion against the phase, after 5 s, per oscillator: "
-              f"{[round(float(e), 3) for e in label_error.mean((0, 1))]}")
+        scored = slice(start, -RATE)  # (the labels' last second is at their Hilbert edge)
+        for name, a, b in (("the estimate against the phase", steps["phase_est"].double(), steps["phase"].double()),
+                           ("the offline labels of the motion against the phase", labels, steps["phase"].double()),
+                           ("the estimate against those labels", steps["phase_est"].double(), labels)):
+            e = circular_error(a, b)[:, scored].mean((0, 1))
+            print(f"  {name}, 5 s to 1 s before the end, per oscillator: {[round(float(x), 3) for x in e]}")
 
 
 if __name__ == "__main__":
