@@ -47,6 +47,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.interpolate import CubicSpline
+from scipy.signal import lfilter
 from scipy.spatial.transform import Rotation
 
 from phase_rl.data.config import SyntheticConfig
@@ -422,11 +423,9 @@ def _stepped(cfg: SyntheticConfig, omega: np.ndarray, rng: np.random.Generator) 
     hold = max(1, int(round(cfg.tempo_step_s * cfg.rate)))
     steps = -(-len(omega) // hold)
     rho = math.exp(-cfg.tempo_step_s / cfg.tempo_step_memory_s)
-    u = np.empty(steps)
-    u[0] = 0.0
     kicks = cfg.tempo_step * rng.standard_normal(steps)
-    for k in range(1, steps):
-        u[k] = rho * u[k - 1] + kicks[k]
+    kicks[0] = 0.0  # the first hold at the drawn tempo
+    u = lfilter([1.0], [1.0, -rho], kicks)  # u[k] = rho u[k - 1] + kicks[k]
     stepped = omega * np.exp(np.repeat(u, hold)[: len(omega)])
     return np.clip(stepped, _TWO_PI * cfg.frequency_hz[0], _TWO_PI * cfg.frequency_hz[1])
 
