@@ -56,11 +56,11 @@ def main(overrides: list[str]) -> None:
         print(f"  agent's own oscillator after 5 s, by its frequency (rad/s: time share / error): {'; '.join(bins)}")
         labels = phase_labels(steps["position"].double().transpose(1, 2), RATE).transpose(1, 2)  # [trials, T, M]
         scored = slice(start, -RATE)  # (the labels' last second is at their Hilbert edge)
-        for name, a, b in (("the estimate against the phase", steps["phase_est"].double(), steps["phase"].double()),
-                           ("the offline labels of the motion against the phase", labels, steps["phase"].double()),
-                           ("the estimate against those labels", steps["phase_est"].double(), labels)):
-            e = circular_error(a, b)[:, scored].mean((0, 1))
-            print(f"  {name}, 5 s to 1 s before the end, per oscillator: {[round(float(x), 3) for x in e]}")
+        for name, e in (("the estimate against the phase", error),  # (every estimate is valid after 5 s)
+                        ("the offline labels of the motion against the phase", circular_error(labels, steps["phase"].double())),
+                        ("the estimate against those labels", circular_error(steps["phase_est"].double(), labels))):
+            print(f"  {name}, 5 s to 1 s before the end, per oscillator: "
+                  f"{[round(float(x), 3) for x in e[:, scored].mean((0, 1))]}")
 
 
 if __name__ == "__main__":

@@ -28,14 +28,19 @@ AXES_M = (0.15, 0.03)  # half-ranges of x and y: the motion synthesis of the fir
 NOISE_M = 1e-4
 
 
-def ellipses(frequencies: list[float], seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
-    """Positions ``[F, T, 3]`` and phases ``[F, T]``, one ellipse per frequency."""
+def ellipse_motion(theta: torch.Tensor, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Positions ``[..., T, 3]`` of the ideal ellipse at phases ``theta [..., T]`` (float64,
+    unwrapped), with NOISE_M of noise, and those phases wrapped."""
     generator = torch.Generator().manual_seed(seed)
-    t = torch.arange(int(SECONDS * RATE), dtype=torch.float64) / RATE
-    theta = 2 * math.pi * torch.tensor(frequencies, dtype=torch.float64)[:, None] * t
     clean = torch.stack([AXES_M[0] * torch.cos(theta), AXES_M[1] * torch.sin(theta), torch.zeros_like(theta)], -1)
     noise = NOISE_M * torch.randn(clean.shape, generator=generator, dtype=torch.float64)
     return clean + noise, torch.atan2(torch.sin(theta), torch.cos(theta))
+
+
+def ellipses(frequencies: list[float], seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Positions ``[F, T, 3]`` and phases ``[F, T]``, one ellipse per frequency."""
+    t = torch.arange(int(SECONDS * RATE), dtype=torch.float64) / RATE
+    return ellipse_motion(2 * math.pi * torch.tensor(frequencies, dtype=torch.float64)[:, None] * t, seed)
 
 
 def mean_error(phases: torch.Tensor, truth: torch.Tensor, start: int) -> float:

@@ -20,7 +20,7 @@ import argparse
 import numpy as np
 import torch
 
-from ellipse_error import AXES_M, NOISE_M, RATE
+from ellipse_error import RATE, ellipse_motion
 from phase_rl.estimator import estimate_offline
 from phase_rl.modules.estimator import TrainedEstimator
 from phase_rl.signal.circular import circular_error
@@ -34,12 +34,8 @@ BINS_S = [(-1.5, 0.0), (0.0, 0.5), (0.5, 1.0), (1.0, 2.0), (2.0, 4.0), (4.0, 7.0
 def ellipse_error(estimator: TrainedEstimator, omega: torch.Tensor, samples: int, seed: int = 0):
     """Errors ``[F, T]`` of the estimate and of the offline labels of ellipses whose angular
     frequency is ``omega [F, T]`` (rad/s)."""
-    generator = torch.Generator().manual_seed(seed)
-    theta = torch.cumsum(omega / RATE, -1)
-    clean = torch.stack([AXES_M[0] * torch.cos(theta), AXES_M[1] * torch.sin(theta), torch.zeros_like(theta)], -1)
-    positions = clean + NOISE_M * torch.randn(clean.shape, generator=generator, dtype=torch.float64)
+    positions, truth = ellipse_motion(torch.cumsum(omega / RATE, -1), seed)
     phases, _ = estimate_offline(estimator, positions, samples)
-    truth = torch.atan2(torch.sin(theta), torch.cos(theta))
     return circular_error(phases.double(), truth), circular_error(phase_labels(positions, RATE), truth)
 
 
