@@ -65,7 +65,9 @@ def test_unknown_stage_is_refused_before_work(tmp_path):
                                             "trainer.supervised.init_checkpoint"),
                                            ("trainer.supervised.init_checkpoint=shipped model.hidden_size=64",
                                             "trainer.supervised.init_checkpoint"),
-                                           ("transforms.agent_phase=knwon", "transforms.agent_phase")])
+                                           ("transforms.agent_phase=knwon", "transforms.agent_phase"),
+                                           ("transforms.phase_noise=-0.1", "transforms.phase_noise"),
+                                           ("trainer.dqn.phase_noise=-0.1", "trainer.dqn.phase_noise")])
 def test_bad_config_value_is_refused_before_anything_is_written(tmp_path, override, key):
     result = run("phase_rl.train", "+experiment=ci_smoke", *override.split(), f"hydra.run.dir={tmp_path}")
     assert result.returncode == 2

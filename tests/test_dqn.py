@@ -378,3 +378,21 @@ def test_paired_difference_sees_a_small_cost_that_the_trial_spread_hides():
              "r_difference": paired["mean"], "r_difference_ci95": [paired["low"], paired["high"]],
              "phase_error_mean": 0.05, "phase_error_std": 0.01}
     assert f"| {paired['mean']:+.4f} ({paired['low']:+.4f} to {paired['high']:+.4f}) |" in closed_loop_table({"group1": entry})
+
+
+def test_dqn_trains_on_noisy_phases_and_validates_on_exact_ones(tmp_path, monkeypatch):
+    """trainer.dqn.phase_noise: PhaseNoise in the training env's chain only."""
+    import phase_rl.trainers.dqn as dqn
+    from phase_rl.transforms.phase_noise import PhaseNoise
+
+    built = []
+
+    def recording_make_env(cfg, *args, **kwargs):
+        env = make_env(cfg, *args, **kwargs)
+        built.append([t for t in env.transform if isinstance(t, PhaseNoise)])
+        return env
+
+    monkeypatch.setattr(dqn, "make_env", recording_make_env)
+    train_dqn(composed(*TINY, "trainer.dqn.phase_noise=0.2"), Run(dir=tmp_path))
+    training, validation = built
+    assert [t.sigma for t in training] == [0.2] and validation == []

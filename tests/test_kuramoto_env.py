@@ -288,3 +288,35 @@ def test_sync_observation_on_reset_and_step(cfg):
     traj = env.rollout(12)
     assert torch.allclose(traj["next", "observation"], sync_observation(traj["next", "phase"], traj["next", "omega"], -1))
     assert torch.equal(traj["next", "observation"][..., 2], traj["next", "omega"][..., -1])
+
+
+# ---------------------------------------------------------------------- PhaseNoise
+def test_phase_noise_perturbs_what_the_agent_sees_and_not_the_dynamics(cfg):
+    """transforms.phase_noise: SyncObservation reads phase + N(0, σ) (wrapped); the env's own
+    phases, and so its trajectory under the same actions, are those of the exact chain."""
+    cfg.transforms.phase_noise = 0.1
+    noisy = make_env(cfg, batch_size=[64], seed=5)
+    cfg.transforms.phase_noise = 0.0
+    exact = make_env(cfg, batch_size=[64], seed=5)
+    action = TensorDict({"action": zero_action(noisy, 64)}, batch_size=[64])
+    runs = [env.rollout(30, policy=lambda td: td.update(action)) for env in (noisy, exact)]
+    torch.testing.assert_close(runs[0]["next", "phase"], runs[1]["next", "phase"])
+    error = wrap(runs[0]["next", "phase_noisy"] - runs[0]["next", "phase"])
+    assert error.std().item() == pytest.approx(0.1, rel=0.05) and abs(error.mean().item()) < 0.005
+    assert runs[0]["next", "phase_noisy"].abs().max() <= math.pi
+    torch.testing.assert_close(runs[0]["next", "observation"],
+                               sync_observation(runs[0]["next", "phase_noisy"], runs[0]["next", "omega"], -1))
+    assert "phase_noisy" not in runs[1].keys(True)
+    check_env_specs(noisy)
+
+
+def test_phase_noise_is_fresh_every_sample_and_reproducible(cfg):
+    from phase_rl.transforms.phase_noise import PhaseNoise
+
+    td = TensorDict({"phase": torch.zeros(2, 8)}, batch_size=[2])
+    draws = [PhaseNoise(0.1, seed=3)(td.clone())["phase_noisy"] for _ in range(2)]
+    torch.testing.assert_close(draws[0], draws[1])  # the same seed, the same draw
+    t = PhaseNoise(0.1, seed=3)
+    assert not torch.equal(t(td.clone())["phase_noisy"], t(td.clone())["phase_noisy"])
+    with pytest.raises(ValueError, match="sigma"):
+        PhaseNoise(-0.1)

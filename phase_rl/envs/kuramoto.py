@@ -333,7 +333,8 @@ def observation_transforms(cfg: DictConfig) -> list:
     SyncObservation, and SyncObservation reads ``cfg.transforms.phase_key``
     (``phase_est``) instead of the true ``phase``; ``HoldUntilObserved`` then holds the
     agent's frequency until every oscillator has an estimate (``transforms.hold_until_observed``);
-    with ``transforms.agent_phase=known`` SyncObservation takes the agent's own phase from ``phase``.
+    with ``transforms.agent_phase=known`` SyncObservation takes the agent's own phase from ``phase``;
+    ``transforms.phase_noise > 0`` puts PhaseNoise before SyncObservation (the DQN's training env).
     """
     from phase_rl.transforms.config import check_agent_phase
     from phase_rl.transforms.sync_observation import SyncObservation
@@ -346,7 +347,14 @@ def observation_transforms(cfg: DictConfig) -> list:
     estimator = transforms[-1] if transforms else None  # PhaseEstimator: (phase_est, phase_est_valid)
     check_agent_phase(cfg.transforms.agent_phase)
     known = estimator is not None and cfg.transforms.agent_phase == "known"
-    transforms.append(SyncObservation(phase_key=cfg.transforms.phase_key, controlled=int(cfg.env.controlled),
+    phase_key = cfg.transforms.phase_key
+    if cfg.transforms.phase_noise > 0:
+        from phase_rl.transforms.phase_noise import PhaseNoise
+
+        transforms.append(PhaseNoise(float(cfg.transforms.phase_noise), seed=int(cfg.seed), in_key=phase_key,
+                                     out_key=f"{phase_key}_noisy"))
+        phase_key = f"{phase_key}_noisy"
+    transforms.append(SyncObservation(phase_key=phase_key, controlled=int(cfg.env.controlled),
                                       agent_phase_key="phase" if known else None))
     if estimator is not None and cfg.transforms.hold_until_observed:
         from phase_rl.transforms.hold import HoldUntilObserved

@@ -112,6 +112,13 @@ class DQNConfig:
     # and after the last collection); 0: never
     save_every_frames: int = 288_000
     checkpoint: str | None = None  # where to also copy the saved checkpoint (e.g. the shipped one)
+    # std (rad) of Gaussian noise on the phases the agent sees while it trains (PhaseNoise;
+    # validation and evaluation see the exact ones): robustness to an estimator's errors
+    phase_noise: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.phase_noise < 0:
+            raise PhaseRLError(f"trainer.dqn.phase_noise: must be >= 0 rad, got {self.phase_noise!r}")
 
 
 @dataclass

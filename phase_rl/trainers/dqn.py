@@ -155,6 +155,7 @@ STATE_SECTIONS = ["seed", "data", "model", "env", "transforms", "trainer.dqn"]
 # SyncObservation is stateless
 TRANSFORM_STATE = {
     "MotionSynthesis": ("generator",),
+    "PhaseNoise": ("generator",),
     "CalibrationBuffer": ("buffer", "count", "calibration"),
     "PhaseEstimator": ("state",),
 }
@@ -251,7 +252,9 @@ def train_dqn(cfg: DictConfig, run: Run) -> Path:
             f"trainer.dqn.num_collectors: {dcfg.num_collectors} must be >= 1 and divide num_envs ({dcfg.num_envs})"
         )
     torch.manual_seed(cfg.seed)
-    env = make_env(cfg, batch_size=[dcfg.num_envs], device=device, seed=cfg.seed)
+    # the training env sees the phases with trainer.dqn.phase_noise; validation the exact ones
+    train_cfg = OmegaConf.merge(cfg, {"transforms": {"phase_noise": float(dcfg.phase_noise)}})
+    env = make_env(train_cfg, batch_size=[dcfg.num_envs], device=device, seed=cfg.seed)
     base = env.base_env
     k = base.samples_per_decision
     if dcfg.frames_per_batch % dcfg.num_envs or (dcfg.frames_per_batch // dcfg.num_envs) % k:
@@ -299,7 +302,7 @@ def train_dqn(cfg: DictConfig, run: Run) -> Path:
 
     # --- data: collector over the batched env, replay buffer of decision transitions
     done_frames = resumed["progress"]["frames"] if resumed is not None else 0
-    collector = make_collector(cfg, env, policy, device, done_frames=done_frames)
+    collector = make_collector(train_cfg, env, policy, device, done_frames=done_frames)
     replay_buffer = TensorDictReplayBuffer(
         storage=LazyTensorStorage(dcfg.buffer_size, device=device),
         sampler=RandomSampler(),

@@ -40,6 +40,11 @@ class TransformsConfig:
     # (the paper's closed loop, the default) or "known", read from the env as a virtual agent
     # knows its own phase (docs/decisions.md, "The agent's own phase")
     agent_phase: str = "estimated"
+    # std (rad) of Gaussian noise on the phases SyncObservation reads (PhaseNoise); the DQN's
+    # training env takes it from trainer.dqn.phase_noise, every other env keeps 0
+    phase_noise: float = 0.0
 
     def __post_init__(self) -> None:
         check_agent_phase(self.agent_phase)
+        if self.phase_noise < 0:
+            raise PhaseRLError(f"transforms.phase_noise: must be >= 0 rad, got {self.phase_noise!r}")

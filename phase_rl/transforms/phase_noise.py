@@ -1,0 +1,45 @@
+"""Gaussian noise on the phases the agent sees: training an agent for the errors of an estimator.
+
+An agent trained on the exact phases of the simulation meets, in the closed loop, phases
+estimated with errors of a few hundredths of a radian; ``PhaseNoise`` adds N(0, σ) per
+oscillator and sample to ``in_key`` and writes ``out_key``, which SyncObservation then reads
+(``trainer.dqn.phase_noise``; docs/decisions.md, "An agent trained on noisy phases").
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import Composite
+from torchrl.envs.transforms import Transform
+
+from phase_rl.signal.circular import wrap
+
+
+class PhaseNoise(Transform):
+    """``out_key [B, M]`` = ``in_key [B, M]`` + N(0, ``sigma``) rad (wrapped), drawn from a generator seeded ``seed``.
+
+    Memoryless: a reset draws a new noise sample for the reset envs' first observation and
+    keeps nothing else.
+    """
+
+    def __init__(self, sigma: float, seed: int = 0, in_key: str = "phase", out_key: str = "phase_noisy"):
+        if sigma < 0:
+            raise ValueError(f"PhaseNoise: sigma must be >= 0 rad, got {sigma!r}")
+        super().__init__(in_keys=[in_key], out_keys=[out_key])
+        self.sigma = float(sigma)
+        self.seed = int(seed)
+        self.generator = torch.Generator().manual_seed(self.seed)
+
+    def _apply_transform(self, phase: torch.Tensor) -> torch.Tensor:
+        if self.generator.device != phase.device:
+            self.generator = torch.Generator(device=phase.device).manual_seed(self.seed)
+        noise = torch.randn(phase.shape, generator=self.generator, device=phase.device, dtype=phase.dtype)
+        return wrap(phase + self.sigma * noise)  # in (-π, π], as the env's
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self._call(tensordict_reset)
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        observation_spec[self.out_keys[0]] = observation_spec[self.in_keys[0]].clone()
+        return observation_spec
