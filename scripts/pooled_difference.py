@@ -29,13 +29,13 @@ def pooled_trials(run_dirs: list[Path]) -> dict[str, dict[str, torch.Tensor]]:
     for run_dir in run_dirs:
         path = run_dir / "results.json"
         try:
-            groups = json.loads(path.read_text())["groups"]
-        except (OSError, json.JSONDecodeError, KeyError) as error:
-            sys.exit(f"error: {path}: not the results of a closed-loop run ({error})")
-        for group, entry in groups.items():
+            groups = {g: (e["r_true_trials"], e["r_est_trials"]) for g, e in json.loads(path.read_text())["groups"].items()}
+        except (OSError, json.JSONDecodeError, KeyError, TypeError) as error:
+            sys.exit(f"error: {path}: not the results of a closed-loop run ({type(error).__name__}: {error})")
+        for group, (r_true, r_est) in groups.items():
             trials = pooled.setdefault(group, {"r_true": [], "r_est": []})
-            trials["r_true"] += entry["r_true_trials"]
-            trials["r_est"] += entry["r_est_trials"]
+            trials["r_true"] += r_true
+            trials["r_est"] += r_est
     return {g: {k: torch.tensor(v, dtype=torch.float64) for k, v in t.items()} for g, t in pooled.items()}
 
 
