@@ -147,16 +147,19 @@ def test_resume_refuses_a_state_of_another_config(uninterrupted_estimator, tmp_p
 
 
 # ---------------------------------------------------------------------- DQN
-def test_killed_dqn_training_resumes_within_the_documented_tolerance(tmp_path):
+@pytest.mark.parametrize("noise", [[], ["trainer.dqn.phase_noise=0.1"]], ids=["exact", "phase_noise"])
+def test_killed_dqn_training_resumes_within_the_documented_tolerance(tmp_path, noise):
+    """... also with PhaseNoise in the training env (its generator is part of the state)."""
     whole_dir, killed_dir = tmp_path / "whole", tmp_path / "killed"
-    result = train(whole_dir, *DQN)
+    overrides = [*DQN, *noise]
+    result = train(whole_dir, *overrides)
     assert result.returncode == 0, result.stderr[-2000:]
     state = killed_dir / "dqn" / "training_state_group1.pt"
     # past the first validation (the best agent so far is part of the state), mid-episode
-    left = kill_midway(killed_dir, DQN, state, lambda p: p["frames"] >= 4000)
+    left = kill_midway(killed_dir, overrides, state, lambda p: p["frames"] >= 4000)
     assert 4000 <= left["frames"] < 9600 and left["best"]["frames"] == 3200
 
-    result = train(killed_dir, *DQN, "resume=true")
+    result = train(killed_dir, *overrides, "resume=true")
     assert result.returncode == 0, result.stderr[-2000:]
     whole, resumed = results(whole_dir)["dqn"]["group1"], results(killed_dir)["dqn"]["group1"]
     for key in ("frames", "decisions", "updates", "saved_at_frames"):
