@@ -3,6 +3,8 @@
 # The shipped phase_rl/checkpoints/dqn_group2.pt is this run (from the repository root):
 #   python -m phase_rl.train +experiment=dqn_group2 trainer.dqn.checkpoint=phase_rl/checkpoints/dqn_group2.pt
 # (without that override the agent stays in the run directory: nothing shipped is overwritten)
+# phase_noise 0.1: of 12 agents (training seeds 0-3 x trainer.dqn.phase_noise 0, 0.05, 0.1 rad), the one
+# with the highest <r> with estimated phases on the closed loop's validation seeds (docs/decisions.md)
 name: dqn_group2
 stages: [dqn, dqn_eval]
 defaults:
@@ -10,5 +12,6 @@ defaults:
 trainer:
   dqn:
     total_frames: 2880000  # 288k decisions = 960 episodes of 30 s
+    phase_noise: 0.1
   dqn_eval:
     groups: [group2]
