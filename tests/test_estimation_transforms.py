@@ -174,3 +174,32 @@ def test_compiled_decision_refuses_another_chain():
     true_phase = TransformedEnv(KuramotoEnv(batch_size=[1], seed=3, **GROUP1), SyncObservation())
     with pytest.raises(PhaseRLError, match="estimated_phase chain"):
         CompiledDecision(true_phase, load_agent(shipped_checkpoint("group1")))
+
+
+def test_the_noise_streams_of_an_env_are_its_own_and_reproducible():
+    """observation_transforms(cfg, seed): the motion's and the phase noise's generators are
+    seeded from the env's seed, each with a stream of its own (noise_seed), so none repeats
+    the env's draws or another's, and the same seed gives the same streams."""
+    from types import SimpleNamespace
+
+    from phase_rl.envs.kuramoto import observation_transforms
+    from phase_rl.trainers.closed_loop import with_transforms
+    from phase_rl.transforms.phase_noise import PhaseNoise
+    from conftest import composed
+
+    cfg = composed("+experiment=closed_loop", "transforms.phase_noise=0.1")
+    chain = with_transforms(cfg, SimpleNamespace(artifacts={}), cfg.env, "estimated_phase")
+
+    def draws(seed):
+        noisy = [t for t in observation_transforms(chain, seed) if isinstance(t, (MotionSynthesis, PhaseNoise))]
+        assert [type(t) for t in noisy] == [MotionSynthesis, PhaseNoise]
+        env_stream = torch.randn(400, generator=torch.Generator().manual_seed(seed))
+        return [env_stream] + [torch.randn(400, generator=t.generator) for t in noisy]
+
+    streams = draws(1000)
+    for i in range(3):
+        for j in range(i + 1, 3):  # not one value of 400 repeated (chance: ~0.05)
+            assert (streams[i].reshape(-1, 1) - streams[j].reshape(1, -1)).abs().min() > 1e-6
+    for again, first in zip(draws(1000), streams):
+        torch.testing.assert_close(again, first, atol=0, rtol=0)
+    assert not torch.equal(draws(2000)[1], streams[1])

@@ -310,6 +310,21 @@ def test_phase_noise_perturbs_what_the_agent_sees_and_not_the_dynamics(cfg):
     check_env_specs(noisy)
 
 
+def test_phase_noise_is_not_the_envs_frequency_noise(cfg):
+    """The agent's observation noise and the env's process noise are independent draws: a
+    generator seeded like the env's would repeat its frequency noise a sample or so apart (the
+    DQN's training env is seeded cfg.seed: 407 of these 480 draws did before noise_seed)."""
+    cfg.transforms.phase_noise = 0.1
+    env = make_env(cfg, batch_size=[2])
+    run = env.rollout(30, policy=lambda td: td.update({"action": zero_action(env, 2)}))
+    observation_noise = wrap(run["next", "phase_noisy"] - run["next", "phase"]) / 0.1
+    mu = torch.tensor(cfg.env.natural_frequencies)
+    frequency_noise = (run["next", "omega"][..., :7] - mu) / cfg.env.sigma_omega
+    distance = (observation_noise.reshape(-1, 1) - frequency_noise.reshape(1, -1)).abs().min(1).values
+    # float32 leaves ~5e-6 of a draw; two independent draws come this close by chance ~2 times in 480
+    assert (distance < 2e-5).sum().item() < 12
+
+
 def test_phase_noise_is_fresh_every_sample_and_reproducible(cfg):
     from phase_rl.transforms.phase_noise import PhaseNoise
 

@@ -325,8 +325,9 @@ def zero_action_index(actions: Sequence[float]) -> int:
     return index
 
 
-def observation_transforms(cfg: DictConfig) -> list:
-    """The transforms between the env and the agent, in order.
+def observation_transforms(cfg: DictConfig, seed: int | None = None) -> list:
+    """The transforms between the env and the agent, in order, for an env seeded ``seed``
+    (default ``cfg.seed``): the transforms' noise streams are derived from it (``noise_seed``).
 
     THE place where the phase-estimation chain goes: when ``cfg.transforms.estimated`` is
     true, MotionSynthesis -> CalibrationBuffer -> PhaseEstimator are inserted here, before
@@ -337,13 +338,15 @@ def observation_transforms(cfg: DictConfig) -> list:
     ``transforms.phase_noise > 0`` puts PhaseNoise before SyncObservation (the DQN's training env).
     """
     from phase_rl.transforms.config import check_agent_phase
+    from phase_rl.transforms.seeding import noise_seed
     from phase_rl.transforms.sync_observation import SyncObservation
 
+    seed = int(cfg.seed if seed is None else seed)
     transforms: list = []
     if cfg.transforms.estimated:
         from phase_rl.transforms.estimation import estimation_transforms
 
-        transforms += estimation_transforms(cfg)
+        transforms += estimation_transforms(cfg, seed)
     estimator = transforms[-1] if transforms else None  # PhaseEstimator: (phase_est, phase_est_valid)
     check_agent_phase(cfg.transforms.agent_phase)
     known = estimator is not None and cfg.transforms.agent_phase == "known"
@@ -351,8 +354,8 @@ def observation_transforms(cfg: DictConfig) -> list:
     if cfg.transforms.phase_noise > 0:
         from phase_rl.transforms.phase_noise import PhaseNoise
 
-        transforms.append(PhaseNoise(float(cfg.transforms.phase_noise), seed=int(cfg.seed), in_key=phase_key,
-                                     out_key=f"{phase_key}_noisy"))
+        transforms.append(PhaseNoise(float(cfg.transforms.phase_noise), seed=noise_seed(seed, "phase_noise"),
+                                     in_key=phase_key, out_key=f"{phase_key}_noisy"))
         phase_key = f"{phase_key}_noisy"
     transforms.append(SyncObservation(phase_key=phase_key, controlled=int(cfg.env.controlled),
                                       agent_phase_key="phase" if known else None))
@@ -370,7 +373,8 @@ def make_env(
     *,
     seed: int | None = None,
 ):
-    """``KuramotoEnv`` from ``cfg.env`` (via hydra instantiate) + ``observation_transforms(cfg)``.
+    """``KuramotoEnv`` from ``cfg.env`` (via hydra instantiate) + ``observation_transforms(cfg, seed)``,
+    seeded ``seed`` (default ``cfg.seed``): the env's generator and the transforms' noise streams.
 
     Everything is created on ``device`` (the env's state, specs and RNG; the transforms
     create their state on the device of the tensordicts they see). An invalid ``device``
@@ -382,13 +386,14 @@ def make_env(
 
     batch_size = [batch_size] if isinstance(batch_size, int) else list(batch_size)
     device = resolve_device(device)
+    seed = int(cfg.seed if seed is None else seed)
     try:
-        base = instantiate(cfg.env, batch_size=batch_size, device=str(device), seed=seed if seed is not None else cfg.seed)
+        base = instantiate(cfg.env, batch_size=batch_size, device=str(device), seed=seed)
     except InstantiationException as error:
         if isinstance(error.__cause__, PhaseRLError):
             raise error.__cause__ from None
         raise
-    return TransformedEnv(base, Compose(*observation_transforms(cfg)))
+    return TransformedEnv(base, Compose(*observation_transforms(cfg, seed)))
 
 
 def make_worker_env(cfg: dict, batch_size: int, device: str, seed: int):
@@ -396,7 +401,7 @@ def make_worker_env(cfg: dict, batch_size: int, device: str, seed: int):
     function, used through ``functools.partial`` over a plain config dict).
 
     ``cfg`` is ``OmegaConf.to_container(cfg, resolve=True)``; ``seed`` the worker's seed: it
-    seeds the env, the transforms' noise (``cfg.seed``) and the worker's global torch RNG
+    seeds the env, the transforms' noise (streams derived from it) and the worker's global torch RNG
     (the exploration of the ε-greedy policy).
     """
     torch.manual_seed(int(seed))

@@ -25,6 +25,7 @@ from phase_rl.estimator import step_function
 from phase_rl.modules.estimator import TrainedEstimator
 from phase_rl.signal.calibration import Calibration
 from phase_rl.signal.motion import motion_from_phase, reference_parameters
+from phase_rl.transforms.seeding import generator_on, noise_seed
 
 
 def reset_mask(tensordict: TensorDictBase | None, batch_shape: torch.Size, device) -> torch.Tensor:
@@ -77,10 +78,8 @@ class MotionSynthesis(_PerSampleTransform):
         self.generator = torch.Generator().manual_seed(seed)
 
     def generator_on(self, device: torch.device) -> torch.Generator:
-        # the noise is drawn on the phases' device: a generator there, seeded ``seed`` (on CPU
-        # the draws are the ones of the CPU generator made in __init__, bit for bit)
-        if self.generator.device != device:
-            self.generator = torch.Generator(device=device).manual_seed(self.seed)
+        """The noise's generator, on ``device`` (CompiledDecision draws from it too)."""
+        self.generator = generator_on(self.generator, self.seed, device)
         return self.generator
 
     def advance(self, tensordict: TensorDictBase, rows: torch.Tensor | None) -> TensorDictBase:
@@ -243,8 +242,9 @@ def reference_trajectory(cfg: DictConfig) -> torch.Tensor:
     return torch.from_numpy(read_recording(reference, marker=cfg.data.marker, unit=cfg.data.unit).require_data().positions)
 
 
-def estimation_transforms(cfg: DictConfig) -> list[Transform]:
-    """MotionSynthesis -> CalibrationBuffer -> PhaseEstimator, as ``cfg.transforms`` sets them."""
+def estimation_transforms(cfg: DictConfig, seed: int) -> list[Transform]:
+    """MotionSynthesis -> CalibrationBuffer -> PhaseEstimator, as ``cfg.transforms`` sets them,
+    for an env seeded ``seed`` (the motion's noise is its ``"motion"`` stream, ``noise_seed``)."""
     motion = cfg.transforms.motion
     if motion.noise_unit not in NOISE_UNITS:
         raise PhaseRLError(f"transforms.motion.noise_unit: {motion.noise_unit!r}, expected one of {list(NOISE_UNITS)}")
@@ -254,7 +254,7 @@ def estimation_transforms(cfg: DictConfig) -> list[Transform]:
     # loaded on cfg.device; PhaseEstimator moves it to the td's device if make_env used another
     estimator = TrainedEstimator.load(cfg.transforms.checkpoint, resolve_device(cfg.device))
     return [
-        MotionSynthesis(alpha, beta, motion.noise * NOISE_UNITS[motion.noise_unit], seed=cfg.seed),
+        MotionSynthesis(alpha, beta, motion.noise * NOISE_UNITS[motion.noise_unit], seed=noise_seed(seed, "motion")),
         CalibrationBuffer(cfg.transforms.calibration_samples),
         PhaseEstimator(estimator, cfg.transforms.calibration_samples, backend=cfg.transforms.backend),
     ]

@@ -14,12 +14,14 @@ from torchrl.data import Composite
 from torchrl.envs.transforms import Transform
 
 from phase_rl.signal.circular import wrap
+from phase_rl.transforms.seeding import generator_on
 
 
 class PhaseNoise(Transform):
     """``out_key [B, M]`` = ``in_key [B, M]`` + N(0, ``sigma``) rad (wrapped), drawn from a generator seeded ``seed``.
 
-    Memoryless: a reset draws a new noise sample for the reset envs' first observation and
+    ``observation_transforms`` seeds it with ``noise_seed(env seed, "phase_noise")``, a stream
+    independent of the env's own draws. Memoryless: a reset draws a new noise sample for the reset envs' first observation and
     keeps nothing else.
     """
 
@@ -32,8 +34,7 @@ class PhaseNoise(Transform):
         self.generator = torch.Generator().manual_seed(self.seed)
 
     def _apply_transform(self, phase: torch.Tensor) -> torch.Tensor:
-        if self.generator.device != phase.device:
-            self.generator = torch.Generator(device=phase.device).manual_seed(self.seed)
+        self.generator = generator_on(self.generator, self.seed, phase.device)
         noise = torch.randn(phase.shape, generator=self.generator, device=phase.device, dtype=phase.dtype)
         return wrap(phase + self.sigma * noise)  # in (-π, π], as the env's
 
