@@ -21,8 +21,8 @@ class PhaseNoise(Transform):
     """``out_key [B, M]`` = ``in_key [B, M]`` + N(0, ``sigma``) rad (wrapped), drawn from a generator seeded ``seed``.
 
     ``observation_transforms`` seeds it with ``noise_seed(env seed, "phase_noise")``, a stream
-    independent of the env's own draws. Memoryless: a reset draws a new noise sample for the reset envs' first observation and
-    keeps nothing else.
+    independent of the env's own draws. Memoryless: a reset draws a new noise sample for the
+    reset envs' first observation and keeps nothing else.
     """
 
     def __init__(self, sigma: float, seed: int = 0, in_key: str = "phase", out_key: str = "phase_noisy"):
