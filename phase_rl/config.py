@@ -1,6 +1,6 @@
 """The root config schema, registered in Hydra's ConfigStore at import time.
 
-Every YAML file under conf/ is merged onto these dataclasses, so a misspelt key or a
+Every YAML file under phase_rl/conf/ (``CONF_DIR``, shipped in the wheel) is merged onto these dataclasses, so a misspelt key or a
 value of the wrong type fails when the config is composed, with Hydra's message naming
 the key, before any work starts.
 """
@@ -8,10 +8,13 @@ the key, before any work starts.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from hydra.core.config_store import ConfigStore
+from omegaconf import DictConfig, OmegaConf
 
 from phase_rl.data.config import DataConfig
+from phase_rl.errors import PhaseRLError
 from phase_rl.envs.config import KuramotoEnvConfig
 from phase_rl.modules.config import EstimatorConfig
 from phase_rl.trainers.config import TrainerConfig
@@ -37,3 +40,18 @@ class Config:
 
 
 ConfigStore.instance().store(name="base_config", node=Config)
+
+
+#: The package's Hydra config directory (shipped inside the wheel).
+CONF_DIR = str(Path(__file__).resolve().parent / "conf")
+
+
+def group_option(group: str, option: str, key: str) -> DictConfig:
+    """The YAML of option ``option`` of config group ``group`` (``phase_rl/conf/<group>/<option>.yaml``),
+    for a stage that needs another option of a group than the run's own (another env group);
+    a one-line PhaseRLError naming ``key`` if there is no such option."""
+    path = Path(CONF_DIR) / group / f"{option}.yaml"
+    if not path.is_file():
+        known = sorted(p.stem for p in path.parent.glob("*.yaml"))
+        raise PhaseRLError(f"{key}: no {group} option {option!r}; known: {', '.join(known)}")
+    return OmegaConf.load(path)

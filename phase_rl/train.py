@@ -19,13 +19,11 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 
-import phase_rl.config  # noqa: F401  (registers the schemas)
+from phase_rl.config import CONF_DIR  # (importing it registers the schemas)
 from phase_rl.errors import PhaseRLError
 from phase_rl.run import Run, atomic_write_text
 
 log = logging.getLogger("phase_rl")
-
-CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
 
 STAGES = {
     "estimator": "phase_rl.trainers.supervised:train_estimator",

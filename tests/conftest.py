@@ -5,7 +5,7 @@ from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 
 import phase_rl.config  # noqa: F401  (registers the schemas)
-from phase_rl.train import CONF_DIR
+from phase_rl.config import CONF_DIR
 
 torch.set_num_threads(1)
 

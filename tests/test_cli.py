@@ -13,7 +13,7 @@ from hydra.errors import ConfigCompositionException
 from omegaconf.errors import ConfigKeyError, ValidationError
 
 import phase_rl.config  # noqa: F401
-from phase_rl.train import CONF_DIR
+from phase_rl.config import CONF_DIR
 
 SAMPLES = Path(__file__).resolve().parent / "data"  # copies of ../shared/samples
 NEXUS = SAMPLES / "vicon_nexus_trajectories.csv"

@@ -18,7 +18,7 @@ import phase_rl.config  # noqa: F401
 from phase_rl.envs import KuramotoEnv, make_env, observation_transforms
 from phase_rl.errors import PhaseRLError
 from phase_rl.signal.circular import order_parameter, wrap
-from phase_rl.train import CONF_DIR
+from phase_rl.config import CONF_DIR
 from phase_rl.transforms import SyncObservation
 from phase_rl.transforms.sync_observation import sync_observation
 

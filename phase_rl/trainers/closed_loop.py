@@ -22,7 +22,7 @@ from phase_rl.envs import make_env
 from phase_rl.modules.qnet import load_agent
 from phase_rl.run import Run
 from phase_rl.signal.circular import circular_error, set_summary
-from phase_rl.trainers.dqn_eval import _with_env, checkpoint_for, group_env_config, rollout, time_averaged_r
+from phase_rl.trainers.dqn_eval import with_env, checkpoint_for, group_env_config, rollout, time_averaged_r
 
 log = logging.getLogger("phase_rl")
 
@@ -38,11 +38,11 @@ def with_transforms(cfg: DictConfig, run: Run, env_cfg: DictConfig, transforms: 
 
     The estimator is ``transforms.checkpoint``, else the one this run trained, else the shipped one.
     """
-    from phase_rl.train import CONF_DIR
+    from phase_rl.config import group_option
 
-    out = _with_env(cfg, env_cfg)
+    out = with_env(cfg, env_cfg)
     if out.transforms.name != transforms:
-        chain = OmegaConf.load(Path(CONF_DIR) / "transforms" / f"{transforms}.yaml")
+        chain = group_option("transforms", transforms, "transforms")
         out.transforms = OmegaConf.merge(out.transforms, chain)
     if out.transforms.checkpoint is None:
         out.transforms.checkpoint = run.artifacts.get("estimator_checkpoint")

@@ -66,22 +66,20 @@ def time_averaged_r(trajectory: TensorDictBase, others_only: bool = False, contr
 
 
 def group_env_config(cfg: DictConfig, group: str) -> DictConfig:
-    """The env config of ``group``: ``cfg.env`` if it is that group, else conf/env/<group>.yaml on ``cfg.env``.
+    """The env config of ``group``: ``cfg.env`` if it is that group, else phase_rl/conf/env/<group>.yaml on ``cfg.env``.
 
     So the settings shared by the groups (σ_ω, dt, actions, integrator, ...) follow
     ``cfg.env`` and its overrides, and the group file brings what is the group's own.
     """
     if group == cfg.env.name:
         return cfg.env
-    from phase_rl.train import CONF_DIR
+    from phase_rl.config import group_option
 
-    path = Path(CONF_DIR) / "env" / f"{group}.yaml"
-    if not path.is_file():
-        raise PhaseRLError(f"trainer.dqn_eval.groups: no env config {path} for group {group!r}")
-    return OmegaConf.merge(cfg.env, OmegaConf.load(path))
+    return OmegaConf.merge(cfg.env, group_option("env", group, "trainer.dqn_eval.groups"))
 
 
-def _with_env(cfg: DictConfig, env_cfg: DictConfig) -> DictConfig:
+def with_env(cfg: DictConfig, env_cfg: DictConfig) -> DictConfig:
+    """A resolved copy of ``cfg`` with ``env_cfg`` as its env."""
     out = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
     out.env = OmegaConf.create(OmegaConf.to_container(env_cfg, resolve=True))
     return out
@@ -109,12 +107,12 @@ def evaluate_agents(cfg: DictConfig, run: Run) -> dict:
         path = checkpoint_for(cfg, run, group)
         actor = load_agent(path, actions=env_cfg.actions, spec=Categorical(len(env_cfg.actions), device=device))
         actor = actor.to(device)  # checkpoints hold CPU weights
-        entries = {"dqn": (_with_env(cfg, env_cfg), actor, False)}
+        entries = {"dqn": (with_env(cfg, env_cfg), actor, False)}
         for name in ecfg.baselines:
             variant = baseline_env_config(env_cfg, name)
             policy = baseline_policy(name, variant, phase_key=cfg.transforms.phase_key,
                                      gain=ecfg.phase_locking_gain, tau_s=ecfg.phase_locking_tau_s)
-            entries[name] = (_with_env(cfg, variant), policy, name == "no_agent")
+            entries[name] = (with_env(cfg, variant), policy, name == "no_agent")
         group_results = {"checkpoint": str(path), "baselines": {}}
         curves[group] = {}
         for name, (run_cfg, policy, others_only) in entries.items():
