@@ -10,7 +10,7 @@ __all__ = ["OnlinePhaseEstimator", "Trajectory", "PhaseRLError"]
 def __getattr__(name: str):
     # Lazy imports keep `import phase_rl` light (no torchrl import for the readers).
     if name == "OnlinePhaseEstimator":
-        from phase_rl.estimator import OnlinePhaseEstimator
+        from phase_rl.serving.online import OnlinePhaseEstimator
 
         return OnlinePhaseEstimator
     if name == "Trajectory":

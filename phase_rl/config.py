@@ -14,8 +14,8 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
 from phase_rl.data.config import DataConfig
-from phase_rl.errors import PhaseRLError
 from phase_rl.envs.config import KuramotoEnvConfig
+from phase_rl.errors import PhaseRLError
 from phase_rl.modules.config import EstimatorConfig
 from phase_rl.trainers.config import TrainerConfig
 from phase_rl.transforms.config import TransformsConfig

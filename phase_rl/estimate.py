@@ -53,8 +53,9 @@ def parse(argv: list[str]) -> EstimateConfig:
 def estimate_file(cfg: EstimateConfig) -> str:
     """Run the estimator on ``cfg.input`` and write ``cfg.output``; returns the summary line."""
     from phase_rl.data.recordings import read_recording
-    from phase_rl.estimator import OnlinePhaseEstimator, estimate_offline
-    from phase_rl.modules.estimator import TrainedEstimator
+    from phase_rl.modules.lstm import TrainedEstimator
+    from phase_rl.serving.online import OnlinePhaseEstimator
+    from phase_rl.serving.step import estimate_offline
 
     path = Path(cfg.input)
     if not path.exists():

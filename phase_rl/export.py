@@ -2,7 +2,7 @@
 
     python -m phase_rl.export format=onnx|torchscript output=PATH [checkpoint=PATH]
 
-The exported graph is :func:`phase_rl.estimator.estimator_step` traced as it is (feature
+The exported graph is :func:`phase_rl.serving.step.estimator_step` traced as it is (feature
 step, normalisation, LSTM, gap extrapolation), so a game engine or a C++ program gets the
 phases phase_rl's own evaluation gets. Inputs: ``calibrated [N, 3]`` (metres, NaN =
 occluded) then the state tensors ``state_<name>`` of :data:`STATE_NAMES`; outputs:
@@ -10,21 +10,15 @@ occluded) then the state tensors ``state_<name>`` of :data:`STATE_NAMES`; output
 A JSON file beside the export (``PATH.json``) holds the names, shapes, dtypes, the model's
 rate and the initial state of one marker; docs/export.md says how to calibrate.
 
-:class:`OnnxStep` runs an ONNX export with onnxruntime and :class:`CompiledStep` the same
-step compiled by AOTInductor on a packed state; they are the ``onnxruntime`` and ``compile``
-backends of :func:`phase_rl.estimator.step_function`.
+The step itself and its serving backends live in :mod:`phase_rl.serving`.
 """
 
 from __future__ import annotations
 
-import io
 import json
-import logging
-import math
 import sys
-import tempfile
 import warnings
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -32,240 +26,9 @@ from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from phase_rl.errors import PhaseRLError, run_command
-from phase_rl.estimator import DTYPE, EagerStep, StreamState, estimator_step
-from phase_rl.modules.estimator import TrainedEstimator
+from phase_rl.modules.lstm import TrainedEstimator
 from phase_rl.run import atomic_write, atomic_write_text
-from phase_rl.signal.features import FeatureState
-
-log = logging.getLogger("phase_rl")
-
-FEATURE_FIELDS = tuple(f.name for f in fields(FeatureState))
-STREAM_FIELDS = tuple(f.name for f in fields(StreamState) if f.name != "features")
-STATE_NAMES = FEATURE_FIELDS + STREAM_FIELDS
-FORMATS = ("onnx", "torchscript")
-ONNX_OPSET = 18
-
-
-def state_tensors(state: StreamState) -> list[torch.Tensor]:
-    """The state as a flat list, in :data:`STATE_NAMES` order."""
-    return [getattr(state.features, name) for name in FEATURE_FIELDS] + [getattr(state, name) for name in STREAM_FIELDS]
-
-
-def state_from_tensors(tensors) -> StreamState:
-    """The inverse of :func:`state_tensors`."""
-    tensors = list(tensors)
-    features = FeatureState(**dict(zip(FEATURE_FIELDS, tensors[: len(FEATURE_FIELDS)])))
-    return StreamState(features=features, **dict(zip(STREAM_FIELDS, tensors[len(FEATURE_FIELDS) :])))
-
-
-class EstimatorStep(torch.nn.Module):
-    """:func:`estimator_step` with flat tensor inputs and outputs, for tracing."""
-
-    def __init__(self, estimator: TrainedEstimator):
-        super().__init__()
-        self.estimator = estimator.eval()
-
-    def forward(self, calibrated: torch.Tensor, *state: torch.Tensor):
-        phase, measured, new_state = estimator_step(self.estimator, state_from_tensors(state), calibrated)
-        return (phase, measured, *state_tensors(new_state))
-
-
-def _example(estimator: TrainedEstimator, n: int = 2) -> tuple[torch.Tensor, ...]:
-    state = StreamState.initial(estimator, n, "cpu")
-    return (torch.zeros(n, 3), *state_tensors(state))
-
-
-def input_names() -> list[str]:
-    return ["calibrated"] + [f"state_{name}" for name in STATE_NAMES]
-
-
-def output_names() -> list[str]:
-    return ["phase", "measured"] + [f"next_state_{name}" for name in STATE_NAMES]
-
-
-def _batch_dim(name: str) -> int:
-    return 1 if name in ("hidden", "cell") else 0  # the LSTM state is [layers, N, H]
-
-
-def onnx_bytes(estimator: TrainedEstimator) -> bytes:
-    """The ONNX model of one step (dynamic number of markers)."""
-    estimator = estimator.cpu().eval()
-    markers = torch.export.Dim("markers", min=2)
-    shapes = ({0: markers}, tuple({_batch_dim(name): markers} for name in STATE_NAMES))  # (calibrated, *state)
-    buffer = io.BytesIO()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        program = torch.onnx.export(
-            EstimatorStep(estimator), _example(estimator), dynamo=True, opset_version=ONNX_OPSET,
-            input_names=input_names(), output_names=output_names(), dynamic_shapes=shapes,
-            verbose=False, optimize=True,
-        )
-        program.save(buffer)
-    return buffer.getvalue()
-
-
-def torchscript_module(estimator: TrainedEstimator) -> torch.jit.ScriptModule:
-    """The TorchScript (traced, frozen) module of one step, loadable with libtorch's ``torch::jit::load``."""
-    estimator = estimator.cpu().eval()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        traced = torch.jit.trace(EstimatorStep(estimator), _example(estimator), check_trace=False)
-        return torch.jit.freeze(traced.eval())
-
-
-def interface(estimator: TrainedEstimator, fmt: str, checkpoint: str) -> dict:
-    """What a program needs beside the graph: names, shapes, rate and the initial state of one marker."""
-    initial = state_tensors(StreamState.initial(estimator, 1, "cpu"))
-    return {
-        "format": fmt,
-        "checkpoint": checkpoint,
-        "rate_hz": estimator.rate,
-        "window": estimator.config.window,
-        "streaming": estimator.config.streaming,
-        "inputs": [{"name": "calibrated", "shape": ["N", 3], "dtype": "float32"}]
-        + [
-            {"name": f"state_{name}", "shape": ["N" if i == _batch_dim(name) else s for i, s in enumerate(t.shape)],
-             "dtype": str(t.dtype).removeprefix("torch.")}
-            for name, t in zip(STATE_NAMES, initial)
-        ],
-        "outputs": output_names(),
-        # null stands for NaN ("no phase yet"), which JSON cannot write
-        "initial_state": {name: _json_values(t.squeeze(_batch_dim(name))) for name, t in zip(STATE_NAMES, initial)},
-    }
-
-
-def _json_values(tensor: torch.Tensor):
-    values = tensor.tolist()
-    return None if isinstance(values, float) and math.isnan(values) else values
-
-
-class OnnxStep(EagerStep):
-    """:func:`estimator_step` through onnxruntime (one thread): the ``onnxruntime`` backend, on
-    CPU tensors; its state is a :class:`StreamState`, as the eager backend's."""
-
-    def __init__(self, estimator: TrainedEstimator, model: bytes | str | Path):
-        super().__init__(estimator)
-        try:
-            import onnxruntime
-        except ImportError:
-            raise PhaseRLError("backend=onnxruntime needs onnxruntime: pip install 'phase_rl[export]'") from None
-        options = onnxruntime.SessionOptions()
-        options.intra_op_num_threads = 1
-        options.inter_op_num_threads = 1
-        options.log_severity_level = 3
-        source = model if isinstance(model, bytes) else str(model)
-        self.session = onnxruntime.InferenceSession(source, options, providers=["CPUExecutionProvider"])
-        self._inputs = input_names()
-        self._outputs = output_names()
-
-    def __call__(self, state: StreamState, calibrated: torch.Tensor):
-        arrays = [calibrated.to(torch.float32).numpy()] + [t.numpy() for t in state_tensors(state)]  # no copies
-        phase, measured, *new_state = (torch.from_numpy(a) for a in self.session.run(self._outputs, dict(zip(self._inputs, arrays))))
-        return phase, measured, state_from_tensors(new_state)
-
-
-class StateLayout:
-    """A :class:`StreamState` as one float32 row per trajectory, ``[N, S]``: each state tensor
-    flattened (batch first), in :data:`STATE_NAMES` order, counts and flags as floats (exact
-    up to 2**24 samples, 46 h at 100 Hz), float64 tensors (the harmonic fit's sums) as the
-    bits of two float32 each. What the ``compile`` backend passes in and out instead of 25
-    tensors: each tensor crossing a compiled graph's boundary costs about 1 us."""
-
-    def __init__(self, template: StreamState):
-        tensors = state_tensors(template)
-        self.shapes = [t.shape[:_batch_dim(name)] + t.shape[_batch_dim(name) + 1 :] for name, t in zip(STATE_NAMES, tensors)]
-        self.dtypes = [t.dtype for t in tensors]
-        self.sizes = [math.prod(shape) * (2 if dtype == torch.float64 else 1)
-                      for shape, dtype in zip(self.shapes, self.dtypes)]
-
-    def pack(self, state: StreamState) -> torch.Tensor:
-        rows = [t.movedim(_batch_dim(name), 0) for name, t in zip(STATE_NAMES, state_tensors(state))]
-        return torch.cat([_as_float32(t.reshape(t.shape[0], -1)) for t in rows], 1)
-
-    def unpack(self, packed: torch.Tensor) -> StreamState:
-        chunks = packed.split(self.sizes, 1)
-        return state_from_tensors(
-            _from_float32(chunk, dtype).reshape(packed.shape[0], *shape).movedim(0, _batch_dim(name))
-            for name, chunk, shape, dtype in zip(STATE_NAMES, chunks, self.shapes, self.dtypes)
-        )
-
-
-def _as_float32(rows: torch.Tensor) -> torch.Tensor:
-    """``rows [N, k]`` as float32 columns: float64 as the bits of two float32 (exactly), others cast."""
-    return rows.contiguous().view(DTYPE) if rows.dtype == torch.float64 else rows.to(DTYPE)
-
-
-def _from_float32(columns: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
-    """The inverse of :func:`_as_float32` for a tensor of ``dtype``."""
-    return columns.contiguous().view(torch.float64) if dtype == torch.float64 else columns.to(dtype)
-
-
-class PackedStep(torch.nn.Module):
-    """:func:`estimator_step` on a packed state: ``(calibrated [N, 3], state [N, S]) ->
-    (phase [N], measured [N], state [N, S])``, for compiling."""
-
-    def __init__(self, estimator: TrainedEstimator, layout: StateLayout):
-        super().__init__()
-        self.estimator = estimator.eval()
-        self.layout = layout
-
-    def forward(self, calibrated: torch.Tensor, state: torch.Tensor):
-        phase, measured, new_state = estimator_step(self.estimator, self.layout.unpack(state), calibrated)
-        return phase, measured, self.layout.pack(new_state)
-
-
-def aot_compile(module: torch.nn.Module, example_inputs: tuple[torch.Tensor, ...]):
-    """``module`` compiled ahead of time by AOTInductor for inputs shaped as ``example_inputs``;
-    returns the package loader, called as ``loader.run([inputs]) -> [outputs]`` (the call of
-    ``AOTICompiledModel`` without its pytree (un)flattening, a few us per tensor)."""
-    with warnings.catch_warnings(), tempfile.TemporaryDirectory() as directory:
-        warnings.simplefilter("ignore")
-        program = torch.export.export(module, example_inputs, strict=False)
-        package = torch._inductor.aoti_compile_and_package(program, package_path=str(Path(directory) / "graph.pt2"))
-        return torch._inductor.aoti_load_package(package).loader
-
-
-class CompiledStep(EagerStep):
-    """:func:`estimator_step` compiled ahead of time by AOTInductor: the ``compile`` backend.
-
-    The feature step, LSTM cell and extrapolation become a few fused C++ loops around three
-    matrix products, called without Python or guards in between. Its state is one packed
-    tensor (:class:`StateLayout`). The first call for a number of trajectories compiles
-    (10-30 s; inductor caches the work on disk for later processes); on a CPU it needs a C++
-    compiler.
-    """
-
-    def __init__(self, estimator: TrainedEstimator):
-        super().__init__(estimator.eval())
-        device = next(estimator.parameters()).device
-        self.layout = StateLayout(StreamState.initial(estimator, 1, device))
-        self._compiled: dict[tuple[int, torch.device], object] = {}
-
-    def __call__(self, state: torch.Tensor, calibrated: torch.Tensor):
-        inputs = [calibrated.to(DTYPE), state]
-        key = (state.shape[0], state.device)
-        if key not in self._compiled:
-            self._compiled[key] = aot_compile(PackedStep(self.estimator, self.layout), tuple(inputs))
-        phase, measured, state = self._compiled[key].run(inputs)
-        return phase, measured, state
-
-    def initial(self, n: int, device=None, calibration_samples=None) -> torch.Tensor:
-        return self.layout.pack(super().initial(n, device, calibration_samples))
-
-    def view(self, state: torch.Tensor) -> StreamState:
-        return self.layout.unpack(state)
-
-    def with_frame(self, state: torch.Tensor, frame: torch.Tensor) -> torch.Tensor:
-        return self.layout.pack(super().with_frame(self.view(state), frame))
-
-    def calibrated_by(self, state: torch.Tensor, rotation: torch.Tensor, samples) -> torch.Tensor:
-        return self.layout.pack(super().calibrated_by(self.view(state), rotation, samples))
-
-    def reset_where(self, state: torch.Tensor, mask: torch.Tensor, calibration_samples=None) -> torch.Tensor:
-        return self.update_where(state, mask, self.initial(state.shape[0], state.device, calibration_samples))
-
-    def update_where(self, state: torch.Tensor, mask: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
-        return torch.where(mask.unsqueeze(-1), other, state)
+from phase_rl.serving.backends import FORMATS, interface, onnx_bytes, torchscript_module
 
 
 @dataclass

@@ -341,7 +341,7 @@ class PhaseStream:
 def _load(cfg: StreamConfig):
     import torch
 
-    from phase_rl.estimator import OnlinePhaseEstimator
+    from phase_rl.serving.online import OnlinePhaseEstimator
 
     torch.set_num_threads(max(1, cfg.threads))
     return OnlinePhaseEstimator.from_checkpoint(

@@ -15,7 +15,12 @@ import math
 
 import torch
 
-from phase_rl.signal.features import FeatureConfig, FeatureState, feature_step, running_centre
+from phase_rl.signal.features import (
+    FeatureConfig,
+    FeatureState,
+    feature_step,
+    running_centre,
+)
 
 RATE = 100.0
 AMPLITUDE = 0.1

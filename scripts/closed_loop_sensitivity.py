@@ -33,7 +33,12 @@ from phase_rl.envs.kuramoto import zero_action_index
 from phase_rl.modules.qnet import load_agent
 from phase_rl.train import CONF_DIR
 from phase_rl.trainers.closed_loop import with_transforms
-from phase_rl.trainers.dqn_eval import checkpoint_for, group_env_config, rollout, time_averaged_r
+from phase_rl.trainers.dqn_eval import (
+    checkpoint_for,
+    group_env_config,
+    rollout,
+    time_averaged_r,
+)
 
 
 class SeenPhase(Transform):

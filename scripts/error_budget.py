@@ -27,8 +27,8 @@ from omegaconf import DictConfig
 import phase_rl.config  # noqa: F401 (registers the config schema)
 from phase_rl.data.dataset import load_dataset, split_dataset
 from phase_rl.data.windows import LabelledBatch
-from phase_rl.estimator import calibrate, stream_phases
-from phase_rl.modules.estimator import TrainedEstimator
+from phase_rl.modules.lstm import TrainedEstimator
+from phase_rl.serving.step import calibrate, stream_phases
 from phase_rl.signal.circular import circular_error
 from phase_rl.train import CONF_DIR
 from phase_rl.trainers.evaluation import score

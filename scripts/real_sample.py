@@ -19,8 +19,8 @@ import numpy as np
 import torch
 
 from phase_rl.data.recordings import read_vicon_csv
-from phase_rl.estimator import calibrate, estimate_offline
-from phase_rl.modules.estimator import TrainedEstimator
+from phase_rl.modules.lstm import TrainedEstimator
+from phase_rl.serving.step import calibrate, estimate_offline
 from phase_rl.signal.baselines import estimate_baseline
 from phase_rl.signal.circular import circular_error
 from phase_rl.signal.labels import phase_labels

@@ -27,8 +27,8 @@ from omegaconf import OmegaConf
 from phase_rl.data.config import DataConfig
 from phase_rl.data.dataset import load_dataset, split_dataset
 from phase_rl.data.windows import LabelledBatch
-from phase_rl.estimator import estimate_offline
-from phase_rl.modules.estimator import TrainedEstimator
+from phase_rl.modules.lstm import TrainedEstimator
+from phase_rl.serving.step import estimate_offline
 from phase_rl.signal.circular import circular_error
 
 BINS_S = ((0, 1), (1, 2), (2, 3), (3, 5), (5, 10), (10, 15))

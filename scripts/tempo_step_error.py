@@ -19,10 +19,10 @@ import argparse
 
 import numpy as np
 import torch
-
 from ellipse_error import RATE, ellipse_motion
-from phase_rl.estimator import estimate_offline
-from phase_rl.modules.estimator import TrainedEstimator
+
+from phase_rl.modules.lstm import TrainedEstimator
+from phase_rl.serving.step import estimate_offline
 from phase_rl.signal.circular import circular_error
 from phase_rl.signal.labels import phase_labels
 

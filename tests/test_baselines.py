@@ -11,8 +11,8 @@ import math
 
 import numpy as np
 import pytest
-import torch
 import scipy.signal
+import torch
 
 from phase_rl.signal.baselines import (
     BASELINES,

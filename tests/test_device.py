@@ -4,14 +4,18 @@ from __future__ import annotations
 
 import pytest
 import torch
+from conftest import composed
 
 from phase_rl.envs import make_env
 from phase_rl.errors import PhaseRLError
 from phase_rl.modules.qnet import read_checkpoint
 from phase_rl.run import Run
-from phase_rl.transforms.estimation import CalibrationBuffer, MotionSynthesis, PhaseEstimator
 from phase_rl.trainers.dqn import train_dqn
-from conftest import composed
+from phase_rl.transforms.estimation import (
+    CalibrationBuffer,
+    MotionSynthesis,
+    PhaseEstimator,
+)
 
 torch.set_num_threads(1)
 

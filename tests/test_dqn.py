@@ -7,13 +7,20 @@ import math
 
 import pytest
 import torch
+from conftest import composed
 from omegaconf import OmegaConf
 from tensordict import TensorDict
 
 from phase_rl.envs import make_env
 from phase_rl.envs.kuramoto import build_adjacency
 from phase_rl.errors import CheckpointError, PhaseRLError
-from phase_rl.modules.qnet import load_agent, make_qvalue_actor, read_checkpoint, save_agent, shipped_checkpoint
+from phase_rl.modules.qnet import (
+    load_agent,
+    make_qvalue_actor,
+    read_checkpoint,
+    save_agent,
+    shipped_checkpoint,
+)
 from phase_rl.run import Run
 from phase_rl.signal.circular import order_parameter
 from phase_rl.train import run_stages
@@ -23,9 +30,13 @@ from phase_rl.trainers.controllers import (
     baseline_env_config,
     baseline_policy,
 )
-from phase_rl.trainers.dqn import decision_transitions, make_collector, train_dqn, worker_seeds
+from phase_rl.trainers.dqn import (
+    decision_transitions,
+    make_collector,
+    train_dqn,
+    worker_seeds,
+)
 from phase_rl.trainers.dqn_eval import group_env_config, rollout, time_averaged_r
-from conftest import composed
 
 torch.set_num_threads(1)
 

@@ -2,16 +2,20 @@
 
 import pytest
 import torch
+from test_estimator import untrained
 from torchrl.envs import Compose, TransformedEnv, check_env_specs
 
 from phase_rl.envs.kuramoto import KuramotoEnv
-from phase_rl.estimator import estimate_offline
+from phase_rl.serving.step import estimate_offline
 from phase_rl.signal.circular import circular_error
 from phase_rl.signal.motion import motion_from_phase, reference_parameters
-from phase_rl.transforms.estimation import CalibrationBuffer, MotionSynthesis, PhaseEstimator
+from phase_rl.transforms.estimation import (
+    CalibrationBuffer,
+    MotionSynthesis,
+    PhaseEstimator,
+)
 from phase_rl.transforms.hold import HoldUntilObserved
 from phase_rl.transforms.sync_observation import SyncObservation
-from test_estimator import untrained
 
 GROUP1 = dict(natural_frequencies=[4.2568, 4.3143, 4.6691, 4.2951, 4.3623, 2.9433, 4.2184], coupling=1.25 / 7)
 ALPHA, BETA = torch.tensor([0.0, 0.0, 1.2]), torch.tensor([0.15, 0.03, 0.0])
@@ -182,10 +186,11 @@ def test_the_noise_streams_of_an_env_are_its_own_and_reproducible():
     the env's draws or another's, and the same seed gives the same streams."""
     from types import SimpleNamespace
 
+    from conftest import composed
+
     from phase_rl.envs.kuramoto import observation_transforms
     from phase_rl.trainers.closed_loop import with_transforms
     from phase_rl.transforms.phase_noise import PhaseNoise
-    from conftest import composed
 
     cfg = composed("+experiment=closed_loop", "transforms.phase_noise=0.1")
     chain = with_transforms(cfg, SimpleNamespace(artifacts={}), cfg.env, "estimated_phase")

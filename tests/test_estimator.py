@@ -6,9 +6,15 @@ import torch
 
 from phase_rl.data.windows import gather_windows, window_indices
 from phase_rl.errors import CheckpointError, PhaseRLError
-from phase_rl.estimator import OnlinePhaseEstimator, calibrate, estimate_offline, stream_phases, trajectory_features
 from phase_rl.modules.config import EstimatorConfig
-from phase_rl.modules.estimator import TrainedEstimator, sincos_to_phase
+from phase_rl.modules.lstm import TrainedEstimator, sincos_to_phase
+from phase_rl.serving.online import OnlinePhaseEstimator
+from phase_rl.serving.step import (
+    calibrate,
+    estimate_offline,
+    stream_phases,
+    trajectory_features,
+)
 from phase_rl.signal.features import FeatureConfig, Normaliser
 
 
@@ -126,7 +132,7 @@ def test_window_network_as_a_tensordict_module():
     """TorchRL code calls the estimator through keys: features_window -> phase_sincos."""
     from tensordict import TensorDict
 
-    from phase_rl.modules.estimator import as_tensordict_module
+    from phase_rl.modules.lstm import as_tensordict_module
 
     estimator = untrained()
     module = as_tensordict_module(estimator.network)

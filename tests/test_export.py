@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from phase_rl.estimator import OnlinePhaseEstimator, calibrate, stream_phases
 from phase_rl.export import main
-from phase_rl.modules.estimator import TrainedEstimator
+from phase_rl.modules.lstm import TrainedEstimator
+from phase_rl.serving.online import OnlinePhaseEstimator
+from phase_rl.serving.step import calibrate, stream_phases
 from phase_rl.signal.features import MIN_EVIDENCE
 
 onnxruntime = pytest.importorskip("onnxruntime")
@@ -172,8 +173,8 @@ def test_bad_format_and_missing_checkpoint_fail_in_one_line_and_write_nothing(tm
 def test_packed_state_holds_every_state_tensor_exactly():
     """The compile backend's one-tensor state: unpacking a packed state gives back every
     tensor of the StreamState, with its shape and dtype (counts, flags and NaN included)."""
-    from phase_rl.estimator import StreamState, estimator_step
-    from phase_rl.export import STATE_NAMES, StateLayout, state_tensors
+    from phase_rl.serving.backends import STATE_NAMES, StateLayout, state_tensors
+    from phase_rl.serving.step import StreamState, estimator_step
 
     estimator = TrainedEstimator.load()
     state = StreamState.initial(estimator, 3, "cpu", calibration_samples=20)

@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from conftest import composed, oscillation
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from phase_rl.estimator import OnlinePhaseEstimator
 from phase_rl.run import Run
+from phase_rl.serving.online import OnlinePhaseEstimator
 from phase_rl.trainers.gaps import evaluate_gaps, span_error
-from conftest import composed, oscillation
 
 ESTIMATOR = OnlinePhaseEstimator.from_checkpoint(calibration_samples=100)
 POSITIONS = oscillation(seconds=10.0)

@@ -15,10 +15,10 @@ from tensordict import TensorDict
 from torchrl.envs import check_env_specs
 
 import phase_rl.config  # noqa: F401
+from phase_rl.config import CONF_DIR
 from phase_rl.envs import KuramotoEnv, make_env, observation_transforms
 from phase_rl.errors import PhaseRLError
 from phase_rl.signal.circular import order_parameter, wrap
-from phase_rl.config import CONF_DIR
 from phase_rl.transforms import SyncObservation
 from phase_rl.transforms.sync_observation import sync_observation
 

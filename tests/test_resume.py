@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import composed
 
 from phase_rl.errors import CheckpointError
 from phase_rl.train import run_stages
@@ -28,7 +29,6 @@ from phase_rl.trainers.checkpointing import (
     restore_rng,
     save_training_state,
 )
-from conftest import composed
 
 torch.set_num_threads(1)
 

@@ -15,10 +15,27 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from phase_rl.errors import PhaseRLError
-from phase_rl.signal.calibration import Calibration, masked_mean_cov, principal_direction, rotation_onto_x
-from phase_rl.signal.circular import circular_error, order_parameter, per_trajectory_error, set_summary, wrap
 from phase_rl.signal import features as features_module
-from phase_rl.signal.features import FeatureConfig, FeatureState, feature_step, features_offline, running_centre
+from phase_rl.signal.calibration import (
+    Calibration,
+    masked_mean_cov,
+    principal_direction,
+    rotation_onto_x,
+)
+from phase_rl.signal.circular import (
+    circular_error,
+    order_parameter,
+    per_trajectory_error,
+    set_summary,
+    wrap,
+)
+from phase_rl.signal.features import (
+    FeatureConfig,
+    FeatureState,
+    feature_step,
+    features_offline,
+    running_centre,
+)
 from phase_rl.signal.labels import phase_labels
 
 torch.set_num_threads(1)

@@ -15,7 +15,7 @@ import pytest
 
 from phase_rl.data.recordings import read_recording
 from phase_rl.errors import PhaseRLError
-from phase_rl.estimator import OnlinePhaseEstimator
+from phase_rl.serving.online import OnlinePhaseEstimator
 from phase_rl.stream import StreamConfig, channel_layout, main, parse, run_lsl
 
 NEXUS = Path(__file__).resolve().parent / "data" / "vicon_nexus_trajectories.csv"

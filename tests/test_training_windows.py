@@ -3,12 +3,17 @@
 import numpy as np
 import torch
 
-from phase_rl.data.windows import LabelledBatch, stream_start_indices, window_indices
 from phase_rl.data.trajectory import Trajectory
-from phase_rl.estimator import calibrate
-from phase_rl.modules.estimator import TrainedEstimator
+from phase_rl.data.windows import LabelledBatch, stream_start_indices, window_indices
+from phase_rl.modules.lstm import TrainedEstimator
+from phase_rl.serving.step import calibrate
 from phase_rl.signal.circular import circular_error
-from phase_rl.trainers.supervised import WindowSet, network_of, phase_loss, stream_start_copies
+from phase_rl.trainers.supervised import (
+    WindowSet,
+    network_of,
+    phase_loss,
+    stream_start_copies,
+)
 
 
 def batch_of(make_oscillation, n=3, seconds=12.0):

@@ -39,10 +39,8 @@ CACHE_FORMAT = 1
 
 def _to_dataclass(cfg: Any, schema: type, key: str):
     """``cfg`` (a dataclass, an OmegaConf DictConfig or a plain dict) as a resolved ``schema`` instance."""
-    from omegaconf import OmegaConf
+    from omegaconf import DictConfig, OmegaConf
     from omegaconf.errors import OmegaConfBaseException
-
-    from omegaconf import DictConfig
 
     try:
         if isinstance(cfg, schema):

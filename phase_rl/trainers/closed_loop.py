@@ -22,7 +22,13 @@ from phase_rl.envs import make_env
 from phase_rl.modules.qnet import load_agent
 from phase_rl.run import Run
 from phase_rl.signal.circular import circular_error, set_summary
-from phase_rl.trainers.dqn_eval import with_env, checkpoint_for, group_env_config, rollout, time_averaged_r
+from phase_rl.trainers.dqn_eval import (
+    checkpoint_for,
+    group_env_config,
+    rollout,
+    time_averaged_r,
+    with_env,
+)
 
 log = logging.getLogger("phase_rl")
 

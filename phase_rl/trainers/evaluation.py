@@ -18,9 +18,9 @@ from omegaconf import DictConfig
 
 from phase_rl.data.dataset import load_dataset, split_dataset
 from phase_rl.data.windows import LabelledBatch
-from phase_rl.estimator import calibrate, estimate_offline, stream_phases
-from phase_rl.modules.estimator import TrainedEstimator
+from phase_rl.modules.lstm import TrainedEstimator
 from phase_rl.run import Run
+from phase_rl.serving.step import calibrate, estimate_offline, stream_phases
 from phase_rl.signal.baselines import estimate_baseline
 from phase_rl.signal.circular import circular_error, per_trajectory_error, set_summary
 

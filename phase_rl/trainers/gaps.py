@@ -21,9 +21,9 @@ from omegaconf import DictConfig
 
 from phase_rl.data.dataset import load_dataset, split_dataset
 from phase_rl.data.windows import LabelledBatch
-from phase_rl.estimator import estimate_offline
-from phase_rl.modules.estimator import TrainedEstimator
+from phase_rl.modules.lstm import TrainedEstimator
 from phase_rl.run import Run
+from phase_rl.serving.step import estimate_offline
 from phase_rl.signal.circular import circular_error
 from phase_rl.trainers.evaluation import checkpoint_to_evaluate
 

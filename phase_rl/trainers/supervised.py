@@ -2,7 +2,7 @@
 
 MSE (the paper; or the chord, ``trainer.supervised.loss``) between the network's (sin, cos)
 and those of the offline PCA + Hilbert label, Adam, the best epoch on the validation loss
-kept. Features come from the one feature step (:func:`phase_rl.estimator.trajectory_features`)
+kept. Features come from the one feature step (:func:`phase_rl.serving.step.trajectory_features`)
 and are normalised by the checkpoint's own normaliser, fitted on train + val only.
 """
 
@@ -22,11 +22,21 @@ from torchrl.record.loggers import get_logger
 from tqdm import tqdm
 
 from phase_rl.data.dataset import load_dataset, split_dataset
-from phase_rl.data.windows import LabelledBatch, gather_windows, run_length, stream_start_indices, window_indices
-from phase_rl.estimator import calibrate, trajectory_features
+from phase_rl.data.windows import (
+    LabelledBatch,
+    gather_windows,
+    run_length,
+    stream_start_indices,
+    window_indices,
+)
 from phase_rl.errors import CheckpointError, PhaseRLError
-from phase_rl.modules.estimator import SHIPPED_CHECKPOINT, TrainedEstimator, estimator_config_from
+from phase_rl.modules.lstm import (
+    SHIPPED_CHECKPOINT,
+    TrainedEstimator,
+    estimator_config_from,
+)
 from phase_rl.run import Run
+from phase_rl.serving.step import calibrate, trajectory_features
 from phase_rl.signal.features import Normaliser
 from phase_rl.trainers.checkpointing import (
     capture_rng,

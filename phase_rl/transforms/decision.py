@@ -20,12 +20,16 @@ from torchrl.envs import Compose, TransformedEnv
 from torchrl.modules import QValueActor
 
 from phase_rl.errors import PhaseRLError
-from phase_rl.estimator import estimator_step
-from phase_rl.export import CompiledStep, StateLayout, aot_compile
-from phase_rl.modules.estimator import TrainedEstimator
+from phase_rl.modules.lstm import TrainedEstimator
+from phase_rl.serving.backends import CompiledStep, StateLayout, aot_compile
+from phase_rl.serving.step import estimator_step
 from phase_rl.signal.calibration import Calibration
 from phase_rl.signal.motion import ellipse_from_phase
-from phase_rl.transforms.estimation import CalibrationBuffer, MotionSynthesis, PhaseEstimator
+from phase_rl.transforms.estimation import (
+    CalibrationBuffer,
+    MotionSynthesis,
+    PhaseEstimator,
+)
 from phase_rl.transforms.hold import HoldUntilObserved
 from phase_rl.transforms.sync_observation import SyncObservation, sync_observation
 

@@ -5,7 +5,7 @@
                  -> PhaseEstimator -> phase_est [B, M]
 
 Each one wraps the project's single implementation of its computation
-(``phase_rl.signal.motion``, ``phase_rl.signal.calibration``, ``phase_rl.estimator``),
+(``phase_rl.signal.motion``, ``phase_rl.signal.calibration``, ``phase_rl.serving``),
 keeps its per-oscillator state in the transform, and resets only the envs named by the
 ``_reset`` mask.
 """
@@ -21,8 +21,8 @@ from torchrl.data import Binary, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from phase_rl.errors import PhaseRLError
-from phase_rl.estimator import step_function
-from phase_rl.modules.estimator import TrainedEstimator
+from phase_rl.modules.lstm import TrainedEstimator
+from phase_rl.serving.backends import step_function
 from phase_rl.signal.calibration import Calibration
 from phase_rl.signal.motion import motion_from_phase, reference_parameters
 from phase_rl.transforms.seeding import generator_on, noise_seed

@@ -16,8 +16,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from phase_rl.estimator import OnlinePhaseEstimator
-from phase_rl.modules.estimator import TrainedEstimator
+from phase_rl.modules.lstm import TrainedEstimator
+from phase_rl.serving.online import OnlinePhaseEstimator
 
 pytestmark = pytest.mark.benchmark
 N = 8
@@ -90,8 +90,8 @@ def _closed_loop_env(batch: int, backend: str = "torch"):
     from hydra.core.global_hydra import GlobalHydra
 
     import phase_rl.config  # noqa: F401
-    from phase_rl.envs import make_env
     from phase_rl.config import CONF_DIR
+    from phase_rl.envs import make_env
 
     GlobalHydra.instance().clear()
     with initialize_config_dir(CONF_DIR, version_base="1.3"):

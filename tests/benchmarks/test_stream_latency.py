@@ -29,7 +29,7 @@ import numpy as np
 import pytest
 import torch
 
-from phase_rl.estimator import OnlinePhaseEstimator
+from phase_rl.serving.online import OnlinePhaseEstimator
 from phase_rl.stream import PhaseStream, channel_layout
 
 pytestmark = pytest.mark.benchmark

@@ -1,0 +1,134 @@
+"""``OnlinePhaseEstimator``: the phase of markers sample by sample, the API a lab program calls."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from phase_rl.data.trajectory import Trajectory
+from phase_rl.errors import PhaseRLError
+from phase_rl.modules.lstm import TrainedEstimator
+from phase_rl.serving.backends import step_function
+from phase_rl.serving.step import DTYPE, estimate_offline
+from phase_rl.signal.calibration import Calibration
+
+
+def _resample(values: np.ndarray, rate_in: float, rate_out: float) -> np.ndarray:
+    """Linear resampling of ``values [T, ...]`` (NaN kept where a neighbour is NaN)."""
+    t_in = np.arange(len(values)) / rate_in
+    t_out = np.arange(int(np.floor(t_in[-1] * rate_out)) + 1) / rate_out
+    flat = values.reshape(len(values), -1)
+    out = np.stack([np.interp(t_out, t_in, column) for column in flat.T], -1)
+    return out.reshape((len(t_out),) + values.shape[1:])
+
+
+class OnlinePhaseEstimator:
+    """Phase of one or more oscillating markers, sample by sample, from past samples only.
+
+    >>> estimator = OnlinePhaseEstimator.from_checkpoint()   # the shipped estimator
+    >>> estimator.reset(2)
+    >>> phases = estimator.step(positions)                    # positions [2, 3], metres, 100 Hz
+
+    Calibration (centre + rotation of the movement axis onto +x) is fitted on a buffer of
+    the first ``calibration_samples`` samples; the output is NaN until it is full and the
+    network's window has filled after it (``warmup`` samples in all).
+    """
+
+    def __init__(self, estimator: TrainedEstimator, calibration_samples: int = 200, backend: str = "torch"):
+        if calibration_samples < 2:
+            raise PhaseRLError(f"calibration.samples must be >= 2, got {calibration_samples}")
+        self.estimator = estimator
+        self.calibration_samples = int(calibration_samples)
+        self.backend = backend
+        self._step = step_function(estimator, backend)
+        self._device = next(estimator.parameters()).device
+        self._forget(1)
+
+    @classmethod
+    def from_checkpoint(
+        cls, path=None, calibration_samples: int = 200, device="cpu", backend: str = "torch"
+    ) -> "OnlinePhaseEstimator":
+        """Load a checkpoint (None: the one shipped with phase_rl).
+
+        ``backend="onnxruntime"`` runs :func:`estimator_step` exported to ONNX (``phase_rl[export]``):
+        the same phases to float tolerance, several times faster per step on a CPU.
+        """
+        return cls(TrainedEstimator.load(path, device), calibration_samples, backend)
+
+    @property
+    def rate(self) -> float:
+        """The sampling rate (Hz) the estimator was trained at; ``step`` expects it."""
+        return self.estimator.rate
+
+    @property
+    def device(self) -> torch.device:
+        """Where the estimator's network (and so its state) lives; ``step`` moves samples there."""
+        return self._device
+
+    @property
+    def warmup(self) -> int:
+        """Samples before the first phase: the calibration buffer, then a full window."""
+        return self.calibration_samples + self.estimator.config.window
+
+    def reset(self, n: int) -> None:
+        """Forget everything; the next ``step`` takes ``n`` trajectories.
+
+        Also runs one throwaway step of ``n`` occluded samples, so that a backend that
+        compiles (``compile``) does it here and not on the first live sample."""
+        self._forget(n)
+        self._step(self._step.initial(self.n, self._device), torch.full((self.n, 3), float("nan"), dtype=DTYPE, device=self._device))
+
+    def _forget(self, n: int) -> None:
+        self.n = int(n)
+        self._buffer: list[torch.Tensor] = []
+        self._calibration: Calibration | None = None
+        self._state = self._step.initial(self.n, self._device)
+        self.measured = torch.zeros(self.n, dtype=torch.bool, device=self._device)
+
+    def step(self, positions) -> np.ndarray | torch.Tensor:
+        """Phases ``[n]`` for the next sample ``positions [n, 3]`` (metres; NaN = occluded)."""
+        as_numpy = not isinstance(positions, torch.Tensor)
+        sample = torch.as_tensor(np.asarray(positions) if as_numpy else positions, dtype=torch.float64, device=self._device)
+        if sample.shape != (self.n, 3):
+            raise PhaseRLError(f"step: positions must be [{self.n}, 3] (after reset({self.n})), got {list(sample.shape)}")
+        if self._calibration is None:
+            self._buffer.append(sample)
+            if len(self._buffer) < self.calibration_samples:
+                phase = torch.full((self.n,), float("nan"), dtype=DTYPE, device=self._device)
+                return phase.cpu().numpy() if as_numpy else phase
+            self._calibration = Calibration.fit(torch.stack(self._buffer, 1))
+            self._state = self._step.calibrated_by(self._state, self._calibration.rotation, self.calibration_samples)
+            self._buffer = []
+        phase, self.measured, self._state = self._step(self._state, self._calibration.apply(sample))
+        return phase.cpu().numpy() if as_numpy else phase
+
+    def estimate(self, trajectory: Trajectory | np.ndarray, rate: float | None = None) -> np.ndarray:
+        """Causal phases ``[T]`` of a whole trajectory (resampled to the model's rate and back).
+
+        Also sets ``self.measured [T]``: False during warm-up and while extrapolating a gap.
+        """
+        if isinstance(trajectory, Trajectory):
+            positions, rate = trajectory.positions, trajectory.rate
+        else:
+            positions, rate = np.asarray(trajectory, dtype=np.float64), rate or self.rate
+        if len(positions) < self.warmup:
+            raise PhaseRLError(
+                f"recording has {len(positions)} samples, shorter than the warm-up of {self.warmup} "
+                f"({self.warmup / self.rate:.2f} s)"
+            )
+        resample = abs(rate - self.rate) > 1e-6 * self.rate
+        model_positions = _resample(positions, rate, self.rate) if resample else positions
+        phases, measured = estimate_offline(
+            self.estimator, torch.from_numpy(model_positions).unsqueeze(0).to(self.device), self.calibration_samples
+        )
+        phases, measured = phases[0].double().cpu().numpy(), measured[0].cpu().numpy()
+        if resample:
+            # map back on the input's time axis: interpolate (cos, sin), not the wrapped angle
+            cos_sin = _resample(np.stack([np.cos(phases), np.sin(phases)], -1), self.rate, rate)
+            pad = len(positions) - len(cos_sin)
+            cos_sin = np.concatenate([cos_sin, np.repeat(cos_sin[-1:], pad, 0)]) if pad > 0 else cos_sin[: len(positions)]
+            phases = np.arctan2(cos_sin[:, 1], cos_sin[:, 0])
+            measured = _resample(measured.astype(float)[:, None], self.rate, rate)[:, 0] > 0.5
+            measured = np.concatenate([measured, np.repeat(measured[-1:], pad)]) if pad > 0 else measured[: len(positions)]
+        self.measured = measured
+        return phases
