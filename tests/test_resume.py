@@ -269,8 +269,23 @@ def test_an_option_added_after_the_state_was_saved_resumes_where_it_is_off(tmp_p
     assert first_difference(before_loss, {"trainer.supervised": {"lr": 0.001, "loss": "mse"}}, "") is None
     assert first_difference(before_loss, {"trainer.supervised": {"lr": 0.001, "loss": "chord"}}, "") == (
         "trainer.supervised.loss", ABSENT, "chord")
-    # and burn-in, whose off is no burn-in (0 samples; every sequence would get it)
-    assert first_difference(before_loss, {"trainer.supervised": {
-        "lr": 0.001, "burn_in": 0, "burn_in_share": 1.0, "stream_start_buffer_samples": None}}, "") is None
-    assert first_difference(before_loss, {"trainer.supervised": {"lr": 0.001, "burn_in": 300}}, "") == (
-        "trainer.supervised.burn_in", ABSENT, 300)
+
+
+def test_a_state_saved_with_a_removed_option_resumes_where_it_was_off(tmp_path):
+    """A state saved before an option was removed resumes where the option had the value that
+    did what the code does without it, and is refused with any other."""
+    from omegaconf import OmegaConf
+
+    from phase_rl.trainers.checkpointing import ABSENT, check_config, first_difference
+
+    now = {"trainer.supervised": {"lr": 0.001}}
+    off = {"trainer.supervised": {"lr": 0.001, "burn_in": 0, "burn_in_share": 1.0, "stream_start_share": 0.0,
+                                  "stream_start_copies": 0, "stream_start_buffer_samples": None}}
+    current = OmegaConf.create({"trainer": {"supervised": {"lr": 0.001}}})  # (a state keeps sections by dotted name)
+    assert first_difference(off, now, "") is None
+    check_config(tmp_path / "s.pt", off, current)
+    on = {"trainer.supervised": {"lr": 0.001, "burn_in": 300}}
+    assert first_difference(on, now, "") == ("trainer.supervised.burn_in", 300, ABSENT)
+    with pytest.raises(CheckpointError, match=r"s\.pt: saved with trainer\.supervised\.burn_in=300, "
+                                              r"the current config has trainer\.supervised\.burn_in=\(absent\);"):
+        check_config(tmp_path / "s.pt", on, current)

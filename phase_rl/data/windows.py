@@ -74,20 +74,6 @@ def window_indices(valid_features: torch.Tensor, labels: torch.Tensor, window: i
     return usable.nonzero()
 
 
-def stream_start_indices(valid_features: torch.Tensor, labels: torch.Tensor, window: int) -> torch.Tensor:
-    """``[K, 2]`` (trajectory, end sample) of the window that begins at each trajectory's first
-    valid feature, where the stream (feature and network state) begins; none for a trajectory
-    whose first ``window`` features are not all valid and labelled."""
-    first = valid_features.to(torch.int8).argmax(-1, keepdim=True)
-    end = first + window - 1
-    inside = end < valid_features.shape[-1]
-    end = end.clamp(max=valid_features.shape[-1] - 1)
-    # counting from the first valid feature, the window is whole if all of it is valid
-    whole = valid_features.cumsum(-1).gather(-1, end) == window
-    keep = (inside & whole & torch.isfinite(labels.gather(-1, end)))[:, 0]
-    return torch.stack([keep.nonzero()[:, 0], end[keep, 0]], -1)
-
-
 def gather_windows(features: torch.Tensor, index: torch.Tensor, window: int) -> torch.Tensor:
     """Windows ``[K, window, F]`` ending at ``index [K, 2]`` of ``features [N, T, F]``."""
     offsets = torch.arange(-window + 1, 1)

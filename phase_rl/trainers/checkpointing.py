@@ -99,8 +99,16 @@ def config_sections(cfg: DictConfig, sections: list[str]) -> dict[str, Any]:
 ABSENT = "(absent)"  # how a key one side does not have is reported
 OFF = (None, False)  # the value a config option added later takes to do what the code did before it
 # options added later whose value for what the code did before them is not off
-ADDED_NOT_OFF = {"trainer.supervised.loss": "mse", "trainer.supervised.burn_in": 0,
-                 "trainer.supervised.burn_in_share": 1.0}
+ADDED_NOT_OFF = {"trainer.supervised.loss": "mse"}
+# options removed since (rejected experiments, issue 26), with the value that did what the code
+# does without them: a state saved with that value resumes, one saved with another is refused
+REMOVED_AT = {
+    "trainer.supervised.stream_start_share": 0.0,
+    "trainer.supervised.stream_start_copies": 0,
+    "trainer.supervised.stream_start_buffer_samples": None,
+    "trainer.supervised.burn_in": 0,
+    "trainer.supervised.burn_in_share": 1.0,
+}
 
 
 def first_difference(saved: Any, current: Any, key: str) -> tuple[str, Any, Any] | None:
@@ -108,7 +116,8 @@ def first_difference(saved: Any, current: Any, key: str) -> tuple[str, Any, Any]
 
     A key the saved side lacks is no difference where the current value is off (None or
     False; or its ``ADDED_NOT_OFF`` value): options are added off, so such a state was made
-    by what the option's off does.
+    by what the option's off does. A key the current side lacks is none where it is a removed
+    option saved at its ``REMOVED_AT`` value (what the code does without it).
     """
     if isinstance(saved, dict) and isinstance(current, dict):
         missing = object()
@@ -118,6 +127,8 @@ def first_difference(saved: Any, current: Any, key: str) -> tuple[str, Any, Any]
                 continue
             was, now = saved.get(name, missing), current.get(name, missing)
             if was is missing and (any(now is off for off in OFF) or ADDED_NOT_OFF.get(sub, missing) == now):
+                continue
+            if now is missing and sub in REMOVED_AT and REMOVED_AT[sub] == was:
                 continue
             if was is missing or now is missing:
                 return sub, ABSENT if was is missing else was, ABSENT if now is missing else now

@@ -22,19 +22,6 @@ class SupervisedConfig:
     validation_windows: int = 8192
     calibration: str = "trajectory"  # "trajectory" or "mixed" (also random first-l buffers)
     buffer_samples: list[int] = field(default_factory=lambda: [10, 20, 50, 100, 200, 300])
-    # the share of each epoch's sequences that begin where a stream begins (fresh feature and
-    # LSTM state), and, in mixed mode, how many extra copies of each training trajectory start
-    # a stream at a random sample (calibrated on the l samples from there); 0: uniform windows only
-    stream_start_share: float = 0.0
-    stream_start_copies: int = 0
-    # the buffer lengths the stream-start copies draw from (None: buffer_samples); short ones
-    # weight the hardest starts, the closed loop's l = 3 among them
-    stream_start_buffer_samples: list[int] | None = None
-    # streaming mode: each sequence first runs (without gradient) through up to this many
-    # valid features before it, so that only the starts of streams begin from the zero state,
-    # as online; 0: every sequence begins from the zero state
-    burn_in: int = 0
-    burn_in_share: float = 1.0  # the share of the sequences that get a burn-in; the others start from zero
     logger: str = "csv"  # a torchrl logger: csv, tensorboard
     log_every: int = 200
     save_every: int = 500  # optimiser steps between training states (also one at each epoch end); 0: never
@@ -48,15 +35,6 @@ class SupervisedConfig:
             raise PhaseRLError(f"trainer.supervised.loss: must be 'mse' or 'chord', got {self.loss!r}")
         if self.calibration not in ("trajectory", "mixed"):
             raise PhaseRLError(f"trainer.supervised.calibration: must be 'trajectory' or 'mixed', got {self.calibration!r}")
-        if not 0.0 <= self.stream_start_share < 1.0:
-            raise PhaseRLError(f"trainer.supervised.stream_start_share: must be in [0, 1), got {self.stream_start_share!r}")
-        if self.burn_in < 0:
-            raise PhaseRLError(f"trainer.supervised.burn_in: must be >= 0 samples, got {self.burn_in!r}")
-        if not 0.0 <= self.burn_in_share <= 1.0:
-            raise PhaseRLError(f"trainer.supervised.burn_in_share: must be in [0, 1], got {self.burn_in_share!r}")
-        if self.stream_start_copies < 0 or (self.stream_start_copies and self.calibration != "mixed"):
-            raise PhaseRLError("trainer.supervised.stream_start_copies: must be >= 0, and 0 unless calibration=mixed "
-                               f"(they are buffer calibrations), got {self.stream_start_copies!r}")
 
 
 @dataclass

@@ -22,13 +22,7 @@ from torchrl.record.loggers import get_logger
 from tqdm import tqdm
 
 from phase_rl.data.dataset import load_dataset, split_dataset
-from phase_rl.data.windows import (
-    LabelledBatch,
-    gather_windows,
-    run_length,
-    stream_start_indices,
-    window_indices,
-)
+from phase_rl.data.windows import LabelledBatch, gather_windows, window_indices
 from phase_rl.errors import CheckpointError, PhaseRLError
 from phase_rl.modules.lstm import (
     SHIPPED_CHECKPOINT,
@@ -54,18 +48,16 @@ from phase_rl.trainers.checkpointing import (
 log = logging.getLogger("phase_rl")
 
 
-def buffer_copy(
-    batch: LabelledBatch, starts: list[int], lengths: list[int]
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """A copy of every trajectory as an online user's stream sees it when it begins at sample
-    ``starts[i]``: calibrated on the ``lengths[i]`` samples from there, nothing seen before the
-    buffer is full. Returns (calibrated positions, rotations, buffer lengths)."""
+def buffer_copy(batch: LabelledBatch, lengths: list[int]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A copy of every trajectory as an online user's stream sees it: calibrated on its first
+    ``lengths[i]`` samples, nothing seen before the buffer is full. Returns (calibrated
+    positions, rotations, buffer lengths)."""
     calibrated = torch.full_like(batch.positions, float("nan"))
     rotations = []
-    for i, (start, samples) in enumerate(zip(starts, lengths)):
-        piece, rotation = calibrate(batch.positions[i : i + 1, start:], samples)
+    for i, samples in enumerate(lengths):
+        piece, rotation = calibrate(batch.positions[i : i + 1], samples)
         piece[:, : samples - 1] = float("nan")
-        calibrated[i : i + 1, start:] = piece
+        calibrated[i : i + 1] = piece
         rotations.append(rotation)
     return calibrated, torch.cat(rotations), torch.tensor(lengths)
 
@@ -81,98 +73,44 @@ def calibrated_copies(
     if mode == "mixed":
         rng = random.Random(seed)
         lengths = [rng.choice(buffer_samples) for _ in range(batch.positions.shape[0])]
-        copies.append(buffer_copy(batch, [0] * len(lengths), lengths))
+        copies.append(buffer_copy(batch, lengths))
     elif mode != "trajectory":
         raise ValueError(f"trainer.supervised.calibration must be 'trajectory' or 'mixed', got {mode!r}")
     return copies
 
 
-def stream_start_copies(
-    batch: LabelledBatch, buffer_samples: list[int], copies: int, span: int, seed: int
-) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
-    """``copies`` copies of every trajectory whose stream begins at a random sample s, as an
-    online user's may begin anywhere in a movement: calibrated on a buffer of the l samples
-    from s (l drawn from ``buffer_samples``), nothing seen before s + l - 1, and ``span``
-    samples left after that where the trajectory is long enough."""
-    rng = random.Random(seed + 1)
-    result = []
-    for _ in range(copies):
-        starts, lengths = [], []
-        for i in range(batch.positions.shape[0]):
-            lengths.append(rng.choice(buffer_samples))
-            starts.append(rng.randrange(max(0, int(batch.lengths[i]) - span - lengths[-1]) + 1))
-        result.append(buffer_copy(batch, starts, lengths))
-    return result
-
-
 class WindowSet:
-    """The trainable windows of a set: features ``[N, T, 6]`` and (trajectory, sample) indices.
+    """The trainable windows of a set: features ``[N, T, 6]`` and the (trajectory, end sample)
+    ``index`` of every window of ``length`` consecutive valid, labelled features."""
 
-    ``index`` holds every window of the first ``pool_rows`` trajectories (all of them by
-    default), drawn uniformly; ``starts`` the window that begins each trajectory's stream,
-    of every row (also those past ``pool_rows``, which are there for their start only).
-
-    With ``burn_in = b`` a streaming sequence comes with the up to ``b`` valid features
-    before it (as many as its run of valid features has), through which the network runs
-    without gradient to the state it would have online; only a sequence that begins a
-    stream (or the run after a gap) starts from the zero state, as online. With
-    ``burn_in_share < 1`` only that share of the windows (drawn once, seeded) gets it, the
-    others begin from the zero state mid-stream.
-    """
-
-    def __init__(self, features: torch.Tensor, valid: torch.Tensor, labels: torch.Tensor, length: int,
-                 pool_rows: int | None = None, burn_in: int = 0, burn_in_share: float = 1.0, seed: int = 0):
-        self.features, self.labels, self.length, self.burn_in = features, labels, length, int(burn_in)
-        pool = slice(0, pool_rows)
-        self.index = window_indices(valid[pool], labels[pool], length)
-        self.starts = stream_start_indices(valid, labels, length)
-        self._all = torch.cat([self.index, self.starts])
-        self.runs = run_length(valid).to(torch.int32) if self.burn_in else None
-        self.burnt = (torch.rand(len(self._all), generator=torch.Generator().manual_seed(seed)) < burn_in_share
-                      if self.burn_in else None)
+    def __init__(self, features: torch.Tensor, valid: torch.Tensor, labels: torch.Tensor, length: int):
+        self.features, self.labels, self.length = features, labels, length
+        self.index = window_indices(valid, labels, length)
 
     def __len__(self) -> int:
         return len(self.index)
 
-    def draw(self, count: int, start_share: float, generator: torch.Generator) -> torch.Tensor:
-        """``count`` rows for an epoch, in order: uniform windows without replacement, and
-        ``start_share`` of them stream starts (with replacement; rows past ``len(self)``)."""
-        starts = round(start_share * count) if len(self.starts) else 0
-        uniform = torch.randperm(len(self.index), generator=generator)[: count - starts]
-        if not starts:
-            return uniform
-        drawn = torch.cat([uniform, len(self.index) + torch.randint(len(self.starts), (starts,), generator=generator)])
-        return drawn[torch.randperm(count, generator=generator)]
+    def draw(self, count: int, generator: torch.Generator) -> torch.Tensor:
+        """``count`` rows for an epoch: uniform windows without replacement."""
+        return torch.randperm(len(self.index), generator=generator)[:count]
 
     def batch(self, rows: torch.Tensor, estimator: TrainedEstimator) -> "TrainingBatch":
-        index = self._all[rows]
+        index = self.index[rows]
         windows = estimator.normalise(gather_windows(self.features, index, self.length))
         if estimator.config.streaming:
             labels = self.labels[index[:, :1], index[:, 1:] + torch.arange(-self.length + 1, 1)]
         else:
             labels = self.labels[index[:, 0], index[:, 1]]
         target = torch.stack([torch.sin(labels), torch.cos(labels)], -1).float()
-        if not self.burn_in:
-            return TrainingBatch(windows, target)
-        first = index[:, 1] - self.length + 1  # each sequence's first sample
-        before = self.runs[index[:, 0], (first - 1).clamp(min=0)].long().masked_fill(first == 0, 0)
-        burn = before.clamp(max=self.burn_in).masked_fill(~self.burnt[rows], 0)
-        # the burn-in left-aligned, as packed sequences take it: samples first - burn .. first - 1
-        samples = ((first - burn).unsqueeze(1) + torch.arange(self.burn_in)).clamp(max=self.features.shape[1] - 1)
-        prefix = estimator.normalise(self.features[index[:, :1], samples])
-        return TrainingBatch(windows, target, prefix, burn)
+        return TrainingBatch(windows, target)
 
 
 @dataclass
 class TrainingBatch:
-    """Sequences ``[N, L, 6]`` (normalised), their targets ``[N, L, 2]`` (or ``[N, 2]`` for
-    windows), and the burn-in before each sequence: ``prefix [N, b, 6]`` whose first
-    ``burn [N]`` samples are the features before it (None: no burn-in)."""
+    """Sequences ``[N, L, 6]`` (normalised) and their targets ``[N, L, 2]`` (or ``[N, 2]`` for windows)."""
 
     windows: torch.Tensor
     target: torch.Tensor
-    prefix: torch.Tensor | None = None
-    burn: torch.Tensor | None = None
 
 
 # the chord loss's smoothing (in units of the unit circle): its gradient is defined at zero error
@@ -198,31 +136,12 @@ def window_loss(estimator: TrainedEstimator, batch: TrainingBatch, kind: str) ->
     if not estimator.config.streaming:
         return phase_loss(estimator.network.window_output(batch.windows), batch.target, kind)
     warmup = estimator.config.window
-    if batch.burn is None or not bool((batch.burn > 0).any()):
-        output, _ = estimator.network(batch.windows)
-        return phase_loss(output[:, warmup:], batch.target[:, warmup:], kind)
-    output, _ = estimator.network(batch.windows, burn_in_state(estimator.network, batch.prefix, batch.burn))
-    scored = torch.arange(batch.windows.shape[1]) >= (warmup - batch.burn).unsqueeze(1)  # [N, L]
-    return phase_loss(output[scored], batch.target[scored], kind)
-
-
-def burn_in_state(network, prefix: torch.Tensor, burn: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The LSTM state ``[layers, N, H]`` after the first ``burn [N]`` samples of ``prefix [N, b, 6]``
-    (zero where ``burn`` is 0), without gradient."""
-    layers, size = network.lstm.num_layers, network.lstm.hidden_size
-    hidden = prefix.new_zeros(layers, prefix.shape[0], size)
-    cell = torch.zeros_like(hidden)
-    some = burn > 0
-    with torch.no_grad():
-        packed = torch.nn.utils.rnn.pack_padded_sequence(prefix[some], burn[some], batch_first=True, enforce_sorted=False)
-        _, (h, c) = network.lstm(packed)
-    hidden[:, some], cell[:, some] = h, c
-    return hidden, cell
+    output, _ = estimator.network(batch.windows)
+    return phase_loss(output[:, warmup:], batch.target[:, warmup:], kind)
 
 
 def build_window_sets(cfg: DictConfig) -> tuple[dict[str, WindowSet], Normaliser, float]:
-    """Label, calibrate and featurise train and val; fit the normaliser on them only
-    (the rows of their uniform windows, not the stream-start copies)."""
+    """Label, calibrate and featurise train and val; fit the normaliser on them only."""
     model_cfg = estimator_config_from(cfg.model)
     train_cfg = cfg.trainer.supervised
     splits = split_dataset(load_dataset(cfg.data), cfg.data.split)
@@ -231,19 +150,12 @@ def build_window_sets(cfg: DictConfig) -> tuple[dict[str, WindowSet], Normaliser
     for name in ("train", "val"):
         batch = LabelledBatch.from_trajectories(splits[name])
         copies = calibrated_copies(batch, train_cfg.calibration, list(train_cfg.buffer_samples), cfg.seed)
-        pool_rows = len(copies) * len(batch.names)  # the rows whose every window is drawn
-        if name == "train" and train_cfg.stream_start_copies:
-            start_buffers = train_cfg.stream_start_buffer_samples or train_cfg.buffer_samples
-            copies += stream_start_copies(batch, list(start_buffers), train_cfg.stream_start_copies,
-                                          length, cfg.seed)
         pairs = [trajectory_features(c, batch.rate, model_cfg.features, frame, lengths) for c, frame, lengths in copies]
         features = torch.cat([f for f, _ in pairs])
         valid = torch.cat([v for _, v in pairs])
-        raw[name] = (features, valid, batch.labels.repeat(len(copies), 1), batch.rate, pool_rows)
-    normaliser = Normaliser.fit(torch.cat([raw[name][0][: raw[name][4]].flatten(0, 1) for name in ("train", "val")]))
-    burn_in = train_cfg.burn_in if model_cfg.streaming else 0
-    sets = {name: WindowSet(f, v, labels, length, pool_rows, burn_in, train_cfg.burn_in_share, cfg.seed)
-            for name, (f, v, labels, _, pool_rows) in raw.items()}
+        raw[name] = (features, valid, batch.labels.repeat(len(copies), 1), batch.rate)
+    normaliser = Normaliser.fit(torch.cat([raw[name][0].flatten(0, 1) for name in ("train", "val")]))
+    sets = {name: WindowSet(f, v, labels, length) for name, (f, v, labels, _) in raw.items()}
     return sets, normaliser, raw["train"][3]
 
 
@@ -381,8 +293,7 @@ def train_estimator(cfg: DictConfig, run: Run) -> None:
     for epoch in range(progress.epoch, train_cfg.epochs):
         estimator.train()
         if progress.order is None:
-            progress.order = sets["train"].draw(steps_per_epoch * train_cfg.batch_size,
-                                                train_cfg.stream_start_share, generator)
+            progress.order = sets["train"].draw(steps_per_epoch * train_cfg.batch_size, generator)
         batches = progress.order.view(steps_per_epoch, -1)[progress.step_in_epoch :]
         bar = tqdm(batches, desc=f"epoch {epoch + 1}/{train_cfg.epochs}", disable=not cfg.progress,
                    initial=progress.step_in_epoch, total=steps_per_epoch)

@@ -8,10 +8,10 @@
 # participants by +experiment=estimator_finetune (eighth session). A 20-epoch run
 # (trainer.supervised.epochs=20) fits the synthetic people better and a real recording worse,
 # and is not shipped (docs/results.md). Run today, this experiment gives validation 0.0640 and
-# test 0.0730 (its shipped run: 0.0651 / 0.0706). Adding
-# trainer.supervised.stream_start_share=0.2 trainer.supervised.stream_start_copies=3 trains
-# on the starts of streams: better after a short buffer and in the closed loop, not on the
-# test set or the real recording (docs/decisions.md).
+# test 0.0730 (its shipped run: 0.0651 / 0.0706). Training on the starts of streams
+# (trainer.supervised.stream_start_share / stream_start_copies) and with a burn-in
+# (trainer.supervised.burn_in) was measured and not adopted (docs/decisions.md); the options
+# were removed after commit 3eb1a25.
 name: estimator
 stages: [estimator, estimator_eval]
 defaults:
