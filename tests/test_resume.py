@@ -255,14 +255,14 @@ def test_an_option_added_after_the_state_was_saved_resumes_where_it_is_off(tmp_p
     from phase_rl.trainers.checkpointing import ABSENT, check_config, first_difference
 
     saved = {"model": {"features": {"scale": "adaptive"}}}
-    off = {"model": {"features": {"scale": "adaptive", "whole_cycle_centre": False, "handover_s": None}}}
+    off = {"model": {"features": {"scale": "adaptive", "harmonic_centre": False, "handover_s": None}}}
     assert first_difference(saved, off, "") is None  # what the code did before the option existed
-    on = {"model": {"features": {"scale": "adaptive", "whole_cycle_centre": True}}}
-    assert first_difference(saved, on, "") == ("model.features.whole_cycle_centre", ABSENT, True)
-    assert first_difference(on, saved, "") == ("model.features.whole_cycle_centre", True, ABSENT)
+    on = {"model": {"features": {"scale": "adaptive", "harmonic_centre": True}}}
+    assert first_difference(saved, on, "") == ("model.features.harmonic_centre", ABSENT, True)
+    assert first_difference(on, saved, "") == ("model.features.harmonic_centre", True, ABSENT)
     check_config(tmp_path / "s.pt", saved, OmegaConf.create(off))
-    with pytest.raises(CheckpointError, match=r"s\.pt: saved with model\.features\.whole_cycle_centre=\(absent\), "
-                                              r"the current config has model\.features\.whole_cycle_centre=True;"):
+    with pytest.raises(CheckpointError, match=r"s\.pt: saved with model\.features\.harmonic_centre=\(absent\), "
+                                              r"the current config has model\.features\.harmonic_centre=True;"):
         check_config(tmp_path / "s.pt", saved, OmegaConf.create(on))
     # an option added with another value for what the code did before it (the paper's MSE)
     before_loss = {"trainer.supervised": {"lr": 0.001}}
@@ -284,6 +284,8 @@ def test_a_state_saved_with_a_removed_option_resumes_where_it_was_off(tmp_path):
     current = OmegaConf.create({"trainer": {"supervised": {"lr": 0.001}}})  # (a state keeps sections by dotted name)
     assert first_difference(off, now, "") is None
     check_config(tmp_path / "s.pt", off, current)
+    features = {"model": {"features": {"scale": "adaptive", "whole_cycle_centre": False}}}
+    assert first_difference(features, {"model": {"features": {"scale": "adaptive"}}}, "") is None
     on = {"trainer.supervised": {"lr": 0.001, "burn_in": 300}}
     assert first_difference(on, now, "") == ("trainer.supervised.burn_in", 300, ABSENT)
     with pytest.raises(CheckpointError, match=r"s\.pt: saved with trainer\.supervised\.burn_in=300, "

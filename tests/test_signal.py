@@ -463,7 +463,7 @@ class TestFeatures:
             _, _, state = feature_step(state, offset[t], RATE, config)
         return state
 
-    def test_whole_cycle_centre_is_the_mean_of_an_asymmetric_stroke(self):
+    def test_whole_cycle_mean_is_the_centre_of_an_asymmetric_stroke(self):
         """A stroke whose midrange is not its mean (a person's): the centre is its mean."""
         config = FeatureConfig(handover_s=20.0)
         t = torch.arange(1000, dtype=torch.float64) / RATE
@@ -478,7 +478,7 @@ class TestFeatures:
         assert state.cycle[3] == 1
         assert float((running_centre(state, RATE, config) - true_centre).norm()) < 0.002
 
-    def test_whole_cycle_centre_bridges_a_short_gap_and_forgets_a_long_one(self):
+    def test_whole_cycle_mean_bridges_a_short_gap_and_forgets_a_long_one(self):
         config = FeatureConfig(handover_s=20.0)
         clean = calibrated_sine(800) - calibrated_sine(800)[:3].mean(0)
         short, long = clean.clone(), clean.clone()
@@ -504,26 +504,6 @@ class TestFeatures:
         # right after the long gap no half cycle from before it is left (one may start right there)
         _, _, after_long = centres(long[:461])
         assert after_long.last_half[3] == 0 and after_long.half[3] <= 1
-
-    def test_whole_cycle_centre_follows_a_drifting_centre_closer_than_the_running_mean(self):
-        t = torch.arange(4000, dtype=torch.float64) / RATE
-        drift = torch.stack([0.03 * torch.sin(2 * math.pi * t / 40), 0.01 * t / 40, torch.zeros_like(t)], -1)
-        positions = calibrated_sine(4000) + drift  # a centre drifting by 3 cm over 40 s
-        true_centre = calibrated_sine(4000).mean(0) + drift
-
-        def centre_error(config):
-            state, errors = FeatureState.initial((), config, torch.float64), []
-            for step in range(len(positions)):
-                _, _, state = feature_step(state, positions[step], RATE, config)
-                errors.append(float((running_centre(state, RATE, config) - true_centre[step]).norm()))
-            return sum(errors[1000:]) / len(errors[1000:])  # after 10 s
-
-        running, whole = (centre_error(FeatureConfig(handover_s=h, whole_cycle_centre=w))
-                          for h, w in ((20.0, False), (None, True)))
-        # a whole-trajectory calibration: the hand-over never acts, the whole-cycle centre does
-        assert whole < 0.5 * running
-        with pytest.raises(PhaseRLError, match="model.features.handover_s"):
-            FeatureConfig(handover_s=20.0, whole_cycle_centre=True)
 
     @staticmethod
     def _ellipse(n: int, start_phase: float, hz: float = 0.5) -> torch.Tensor:

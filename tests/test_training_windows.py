@@ -75,12 +75,30 @@ def test_fine_tuning_may_change_the_features_and_saves_the_runs(tmp_path):
     """The network's shape must be the parent's; its features are the run's, in training and in
     the checkpoint it is served with."""
     shipped = TrainedEstimator.load()
-    tuned = fine_tune(tmp_path, "trainer.supervised.lr=0.001", "model.features.whole_cycle_centre=true",
-                      "model.features.handover_s=null", "model.features.half_cycle_centre=false",
-                      "model.features.harmonic_centre=false")
-    assert shipped.config.features.whole_cycle_centre is False
-    assert tuned.config.features.whole_cycle_centre is True and tuned.config.features.handover_s is None
+    tuned = fine_tune(tmp_path, "trainer.supervised.lr=0.001", "model.features.handover_s=null",
+                      "model.features.half_cycle_centre=false", "model.features.harmonic_centre=false")
+    assert shipped.config.features.handover_s == 20.0 and shipped.config.features.half_cycle_centre is True
+    assert tuned.config.features.handover_s is None and tuned.config.features.half_cycle_centre is False
     assert network_of(tuned.config) == network_of(shipped.config)
+
+
+def test_a_checkpoint_saved_with_the_removed_whole_cycle_centre_loads_where_it_was_off(tmp_path):
+    """model.features.whole_cycle_centre was removed: the shipped checkpoint, saved with it
+    off, loads without it; one saved with it on is refused in one line naming the file."""
+    import pytest
+
+    from phase_rl.errors import CheckpointError
+    from phase_rl.modules.lstm import SHIPPED_CHECKPOINT
+
+    payload = torch.load(SHIPPED_CHECKPOINT, weights_only=False)
+    assert payload["config"]["features"]["whole_cycle_centre"] is False
+    assert not hasattr(TrainedEstimator.load().config.features, "whole_cycle_centre")
+    features = {**payload["config"]["features"], "whole_cycle_centre": True, "handover_s": None}
+    torch.save({**payload, "config": {**payload["config"], "features": features}}, tmp_path / "on.pt")
+    with pytest.raises(CheckpointError) as error:
+        TrainedEstimator.load(tmp_path / "on.pt")
+    message = str(error.value)
+    assert "\n" not in message and message.startswith(f"{tmp_path / 'on.pt'}: ") and "whole_cycle_centre" in message
 
 
 def constant_fit(angles: torch.Tensor, kind: str) -> torch.Tensor:

@@ -131,6 +131,10 @@ def _config_of(path: Path, saved: dict) -> EstimatorConfig:
     raw = dict(saved)
     # checkpoints saved before the centre's hand-over was added were trained without it
     features = {"handover_s": None, **raw.pop("features", {})}
+    # an option removed after commit 3eb1a25 (a rejected experiment): dropped where it was off
+    if features.pop("whole_cycle_centre", False):
+        raise CheckpointError(f"{path}: saved with model.features.whole_cycle_centre=True, which this version of "
+                              "phase_rl no longer implements (a checkpoint of an earlier version)")
     for where, values, schema in (("model", raw, EstimatorConfig), ("model.features", features, FeatureConfig)):
         unknown = sorted(set(values) - {f.name for f in fields(schema)})
         if unknown:

@@ -35,12 +35,6 @@ Two scalings (``FeatureConfig.scale``):
   whole cycle, which is the centre of any periodic stroke, symmetric or not; it hands over
   to the running mean linearly as the evidence grows to ``handover_s`` seconds.
 
-  With ``whole_cycle_centre`` the features are taken around the mean over the last whole
-  cycle for good, after any buffer or none (the running mean only until a cycle has been
-  seen). The running mean lags a drifting centre by two time constants (6 s); the last whole
-  cycle by about three quarters of a period, and it is the centre of the stroke, symmetric
-  or not (docs/decisions.md).
-
   With ``half_cycle_centre`` (and ``handover_s``), after a buffer shorter than
   ``HALF_CYCLE_BUFFER_S``, the centre and the position amplitude are, from the second
   turning point until the first whole cycle has been timed, those of the half cycle between
@@ -84,8 +78,6 @@ class FeatureConfig:
     # None: the running mean from the start, as a checkpoint saved before it existed was trained
     # (docs/decisions.md)
     handover_s: float | None = None
-    # the mean over the last whole cycle, once one has been seen, after any buffer (handover_s: null)
-    whole_cycle_centre: bool = False
     # after a buffer shorter than HALF_CYCLE_BUFFER_S, before the first whole cycle, once both turning
     # points have been seen: the mean and RMS amplitude of the half cycle between them instead of
     # the running ones (docs/decisions.md)
@@ -106,9 +98,6 @@ class FeatureConfig:
         if self.harmonic_centre and not self.half_cycle_centre:
             raise PhaseRLError("model.features.harmonic_centre: needs half_cycle_centre (it ends at the second "
                                "turning point), got half_cycle_centre=false")
-        if self.whole_cycle_centre and self.handover_s is not None:
-            raise PhaseRLError("model.features.handover_s: must be null with whole_cycle_centre (the whole-cycle "
-                               f"centre is then used for good), got {self.handover_s!r}")
 
 
 @dataclass
@@ -125,7 +114,7 @@ class FeatureState:
     mean_square: torch.Tensor  # [...] running mean squared distance to the centre
     velocity_square: torch.Tensor  # [...] running mean squared velocity
     evidence: torch.Tensor  # [...] samples the running statistics stand for (buffer + seen since)
-    # the whole-cycle centre (all kept at 0 while neither handover_s nor whole_cycle_centre is set);
+    # the whole-cycle centre (all kept at 0 while handover_s is not set);
     # floats, not bools, for export
     half: torch.Tensor  # [..., 4] sum of the positions since the last crossing, and their number
     last_half: torch.Tensor  # [..., 4] the same over the half cycle before (number 0: none)
@@ -232,16 +221,12 @@ def running_centre(state: FeatureState, rate: float, config: FeatureConfig, with
     is off by ~0.2 amplitudes for seconds. The mean over a whole cycle is the centre of any
     periodic stroke, so once a cycle has been seen the centre starts there and hands over to
     the running mean linearly as the evidence grows to ``handover_s`` (none after a longer
-    buffer or a whole-trajectory calibration). With ``whole_cycle_centre`` it stays there.
-    With ``half_cycle_centre`` (and ``with_half_cycle``) the running mean gives way, before the
+    buffer or a whole-trajectory calibration). With ``half_cycle_centre`` (and ``with_half_cycle``) the running mean gives way, before the
     first whole cycle, to the mean of the half cycle between the turning points (:func:`half_cycle`).
     """
-    if config.whole_cycle_centre:
-        weight = state.cycle[..., 3:]
-    elif config.handover_s is None:
+    if config.handover_s is None:
         return state.centre2
-    else:
-        weight = (1.0 - state.evidence.unsqueeze(-1) / (config.handover_s * rate)).clamp(min=0.0) * state.cycle[..., 3:]
+    weight = (1.0 - state.evidence.unsqueeze(-1) / (config.handover_s * rate)).clamp(min=0.0) * state.cycle[..., 3:]
     base = state.centre2
     if config.half_cycle_centre and with_half_cycle:
         weight_half, mean, _ = half_cycle(state, rate)
@@ -383,12 +368,9 @@ HALF_CYCLE_BUFFER_S = 1.0  # after a calibration buffer this long or longer, no 
 
 
 def _in_handover(state: FeatureState, rate: float, config: FeatureConfig) -> bool:
-    """Whether any entry may still need the whole-cycle centre (always, with ``whole_cycle_centre``).
-    Once every entry's evidence is past the hand-over its weight is 0 for good, and the eager
-    step skips its ~35 operations; a traced or compiled step keeps them (no data-dependent
-    branch)."""
-    if config.whole_cycle_centre:
-        return True
+    """Whether any entry may still need the whole-cycle centre. Once every entry's evidence is
+    past the hand-over its weight is 0 for good, and the eager step skips its ~35 operations;
+    a traced or compiled step keeps them (no data-dependent branch)."""
     if config.handover_s is None:
         return False
     if torch.jit.is_tracing() or torch.compiler.is_compiling() or torch.onnx.is_in_onnx_export():

@@ -92,7 +92,7 @@ def config_sections(cfg: DictConfig, sections: list[str]) -> dict[str, Any]:
     values = {}
     for name in sections:
         value = OmegaConf.select(cfg, name)
-        values[name] = OmegaConf.to_container(value, resolve=True) if isinstance(value, DictConfig) else value
+        values[name] = OmegaConf.to_container(value, resolve=True, enum_to_str=True) if isinstance(value, DictConfig) else value
     return values
 
 
@@ -108,6 +108,7 @@ REMOVED_AT = {
     "trainer.supervised.stream_start_buffer_samples": None,
     "trainer.supervised.burn_in": 0,
     "trainer.supervised.burn_in_share": 1.0,
+    "model.features.whole_cycle_centre": False,
 }
 
 
