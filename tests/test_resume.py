@@ -286,6 +286,12 @@ def test_a_state_saved_with_a_removed_option_resumes_where_it_was_off(tmp_path):
     check_config(tmp_path / "s.pt", off, current)
     features = {"model": {"features": {"scale": "adaptive", "whole_cycle_centre": False}}}
     assert first_difference(features, {"model": {"features": {"scale": "adaptive"}}}, "") is None
+    data = {"data": {"synthetic": {"groups": 48, "stepping_groups": [], "tempo_step": 0.1, "tempo_step_s": 0.1,
+                                   "tempo_step_memory_s": 2.0}}}
+    assert first_difference(data, {"data": {"synthetic": {"groups": 48}}}, "") is None
+    stepping = {"data": {"synthetic": {"groups": 48, "stepping_groups": [37, 38]}}}
+    assert first_difference(stepping, {"data": {"synthetic": {"groups": 48}}}, "") == (
+        "data.synthetic.stepping_groups", [37, 38], ABSENT)
     on = {"trainer.supervised": {"lr": 0.001, "burn_in": 300}}
     assert first_difference(on, now, "") == ("trainer.supervised.burn_in", 300, ABSENT)
     with pytest.raises(CheckpointError, match=r"s\.pt: saved with trainer\.supervised\.burn_in=300, "

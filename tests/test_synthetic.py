@@ -414,38 +414,3 @@ def test_synthetic_xl_extends_synthetic_large():
     assert xl["split"].pop("test_groups") == large["split"].pop("test_groups")
     assert set(large["split"].pop("train_groups")) < set(xl["split"].pop("train_groups"))
     assert xl == large
-
-
-def test_stepping_groups_change_tempo_in_held_steps(small):
-    """A stepping group's tempo is constant within each tempo_step_s and jumps between them,
-    within frequency_hz; every other group is bit-identical to the data without them."""
-    stepping = synthetic.generate(replace(SMALL, stepping_groups=[2], tempo_step=0.1))
-    hold = int(round(SMALL.tempo_step_s * SMALL.rate))
-    for plain, stepped in zip(small, stepping):
-        if plain.group == 1:
-            assert np.array_equal(plain.positions, stepped.positions, equal_nan=True)
-            continue
-        speed = np.diff(stepped.extra["latent_phase"]) * SMALL.rate  # rad/s
-        change = np.abs(np.diff(speed))  # (the burn-in is whole steps, so each step starts at a sample k * hold)
-        at_steps = np.zeros(len(change), dtype=bool)
-        at_steps[hold - 1 :: hold] = True
-        assert change[at_steps].mean() > 0.03 * speed.mean() and change[at_steps].mean() > 5 * change[~at_steps].mean()
-        assert speed.max() <= 2 * np.pi * SMALL.frequency_hz[1] * 1.5  # (period jitter and coupling on top)
-    with pytest.raises(PhaseRLError, match="data.synthetic.stepping_groups"):
-        synthetic.generate(replace(SMALL, stepping_groups=[3]))
-
-
-def test_synthetic_xl_stepping_is_synthetic_xl_with_stepping_groups():
-    """Only groups outside validation and test step their tempo: the split, the validation
-    trials and the test set are those of data=synthetic_xl."""
-    from omegaconf import OmegaConf
-
-    from tests.test_cli import compose_config
-
-    xl = OmegaConf.to_container(compose_config("data=synthetic_xl").data)
-    stepping = OmegaConf.to_container(compose_config("data=synthetic_xl_stepping").data)
-    groups = stepping["synthetic"].pop("stepping_groups")
-    assert groups and min(groups) > max(xl["split"]["test_groups"]) and min(groups) > 3
-    assert set(groups) <= set(xl["synthetic"]["sinusoidal_groups"]) and xl["synthetic"]["stepping_groups"] == []
-    xl["synthetic"].pop("stepping_groups")
-    assert stepping == xl

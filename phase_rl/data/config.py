@@ -37,12 +37,6 @@ class SyntheticConfig:
     gap_trial_fraction: float = 0.3
     gap_s: list[float] = field(default_factory=lambda: [0.05, 0.5])
     sinusoidal_groups: list[int] = field(default_factory=list)  # groups (1-based) of near-sinusoidal, regular movers
-    # groups (1-based) whose tempo moves in steps, as a controller's does: every tempo_step_s
-    # the log-frequency takes a step of N(0, tempo_step), pulled back over tempo_step_memory_s
-    stepping_groups: list[int] = field(default_factory=list)
-    tempo_step: float = 0.1
-    tempo_step_s: float = 0.1
-    tempo_step_memory_s: float = 2.0
 
 
 @dataclass

@@ -24,11 +24,6 @@ and the same qualitative features. Every trajectory is built from a latent phase
   amplitude jitter and tempo drift, are scaled by one factor ``U(0, 0.2)``: movements close
   to the pure, steady ellipse that the closed loop's motion synthesis draws (none in the
   default dataset).
-* **Stepping tempo.** In ``cfg.stepping_groups`` the frequency is also multiplied by
-  ``exp(u)``, ``u`` held for ``tempo_step_s`` and then stepped: ``u <- rho u + N(0, tempo_step)``
-  with ``rho = exp(-tempo_step_s / tempo_step_memory_s)``, the frequency kept within
-  ``frequency_hz``. That is how the closed loop's agent moves: a new frequency every 0.1 s
-  (none in the default dataset).
 * **Recording.** Slow drift of the movement centre, white sensor noise, a random 3-D
   rotation (PC1 sign convention of phase_rl.signal.calibration kept: the movement axis's
   largest component is positive) and position offset, occlusion gaps (NaN rows).
@@ -47,7 +42,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.interpolate import CubicSpline
-from scipy.signal import lfilter
 from scipy.spatial.transform import Rotation
 
 from phase_rl.data.config import SyntheticConfig
@@ -63,7 +57,7 @@ BURN_IN_S = 10.0
 SINUSOIDAL_SCALE = 0.2  # participants of cfg.sinusoidal_groups keep at most this share of their departures from a steady sinusoid
 _TWO_PI = 2.0 * math.pi
 # Spawn-key tags of the three seed levels.
-_PARTICIPANT, _SESSION, _TRAJECTORY, _STEPS = 1, 2, 3, 4
+_PARTICIPANT, _SESSION, _TRAJECTORY = 1, 2, 3
 
 
 def _rng(seed: int, *key: int) -> np.random.Generator:
@@ -128,12 +122,6 @@ def _check(cfg: SyntheticConfig) -> None:
         raise PhaseRLError(f"data.synthetic.conditions: repeated names in {list(cfg.conditions)}")
     for name in cfg.conditions:
         _is_coupled(name)
-    stepping = [g for g in cfg.stepping_groups if not 1 <= g <= cfg.groups]
-    if stepping:
-        raise PhaseRLError(f"data.synthetic.stepping_groups: groups {stepping} outside 1..{cfg.groups}")
-    if cfg.stepping_groups and not (cfg.tempo_step >= 0 and cfg.tempo_step_s > 0 and cfg.tempo_step_memory_s > 0):
-        raise PhaseRLError("data.synthetic.tempo_step, tempo_step_s, tempo_step_memory_s: must be >= 0, > 0 and > 0, got "
-                           f"{cfg.tempo_step}, {cfg.tempo_step_s}, {cfg.tempo_step_memory_s}")
     outside = [g for g in cfg.sinusoidal_groups if not 1 <= g <= cfg.groups]
     if outside:
         raise PhaseRLError(f"data.synthetic.sinusoidal_groups: groups {outside} outside 1..{cfg.groups}")
@@ -417,19 +405,6 @@ def _trial_draw(cfg: SyntheticConfig, part: _Participant, key: tuple[int, ...], 
     )
 
 
-def _stepped(cfg: SyntheticConfig, omega: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """``omega [L]`` (rad/s) times ``exp(u)``, ``u`` a mean-reverting random walk in steps held
-    for ``tempo_step_s`` (see the module docstring), kept within ``frequency_hz``."""
-    hold = max(1, int(round(cfg.tempo_step_s * cfg.rate)))
-    steps = -(-len(omega) // hold)
-    rho = math.exp(-cfg.tempo_step_s / cfg.tempo_step_memory_s)
-    kicks = cfg.tempo_step * rng.standard_normal(steps)
-    kicks[0] = 0.0  # the first hold at the drawn tempo
-    u = lfilter([1.0], [1.0, -rho], kicks)  # u[k] = rho u[k - 1] + kicks[k]
-    stepped = omega * np.exp(np.repeat(u, hold)[: len(omega)])
-    return np.clip(stepped, _TWO_PI * cfg.frequency_hz[0], _TWO_PI * cfg.frequency_hz[1])
-
-
 # ---------------------------------------------------------------------------------------
 # Latent phases: all sessions integrated together (rows: sessions, columns: participants).
 
@@ -608,9 +583,6 @@ def generate(cfg: SyntheticConfig | None = None) -> list[Trajectory]:
             coupling[row] = cfg.coupling
         drift = drift * np.array([parts[g, p].irregularity for p in range(n_p)])[:, None]
         rad = _TWO_PI * freq[:, None] * (1.0 + cfg.frequency_drift * drift)
-        if g + 1 in cfg.stepping_groups:
-            rad = np.broadcast_to(rad, (n_p, total))  # (a blinded row's drift may be one column)
-            rad = np.stack([_stepped(cfg, rad[p], _rng(cfg.seed, _STEPS, g, p, _condition_key(name), t)) for p in range(n_p)])
         omega[row, :, :total] = rad
         omega[row, :, total:] = rad[:, -1:]
         own = _max_cycles(cfg, total)

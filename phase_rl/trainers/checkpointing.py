@@ -109,6 +109,10 @@ REMOVED_AT = {
     "trainer.supervised.burn_in": 0,
     "trainer.supervised.burn_in_share": 1.0,
     "model.features.whole_cycle_centre": False,
+    "data.synthetic.stepping_groups": [],
+    "data.synthetic.tempo_step": 0.1,
+    "data.synthetic.tempo_step_s": 0.1,
+    "data.synthetic.tempo_step_memory_s": 2.0,
 }
 
 
