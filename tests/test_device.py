@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import pytest
 import torch
-from conftest import composed
+from helpers import composed
 
-from phase_rl.envs import make_env
 from phase_rl.errors import PhaseRLError
+from phase_rl.factories import make_env
 from phase_rl.modules.qnet import read_checkpoint
 from phase_rl.run import Run
 from phase_rl.trainers.dqn import train_dqn
@@ -30,7 +30,7 @@ TINY_ESTIMATED = [
     "trainer.dqn.annealing_frames=800",
     "trainer.dqn.batch_size=16",
     "trainer.dqn.eval_every_frames=0",
-    "trainer.dqn.logger=",
+    "trainer.dqn.logger=null",
     "progress=false",
 ]
 

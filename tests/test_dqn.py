@@ -7,13 +7,13 @@ import math
 
 import pytest
 import torch
-from conftest import composed
+from helpers import composed
 from omegaconf import OmegaConf
 from tensordict import TensorDict
 
-from phase_rl.envs import make_env
 from phase_rl.envs.kuramoto import build_adjacency
 from phase_rl.errors import CheckpointError, PhaseRLError
+from phase_rl.factories import make_env
 from phase_rl.modules.qnet import (
     load_agent,
     make_qvalue_actor,
@@ -145,7 +145,7 @@ def test_worker_env_constructor_is_picklable_and_seeded():
     import functools
     import pickle
 
-    from phase_rl.envs.kuramoto import make_worker_env
+    from phase_rl.factories import make_worker_env
 
     cfg = composed()
     plain = OmegaConf.to_container(cfg, resolve=True)
@@ -182,7 +182,7 @@ def test_multi_process_collection_gives_whole_batches_and_syncs_the_policy():
 
 
 def test_multi_process_training_has_the_frames_and_updates_of_one_process(tmp_path):
-    budget = ["trainer.dqn.eval_every_frames=0", "trainer.dqn.logger=", "trainer.dqn.num_envs=4",
+    budget = ["trainer.dqn.eval_every_frames=0", "trainer.dqn.logger=null", "trainer.dqn.num_envs=4",
               "trainer.dqn.frames_per_batch=400", "trainer.dqn.total_frames=1200", "trainer.dqn.init_random_frames=400"]
     stats = {}
     for n in (1, 2):
@@ -311,7 +311,7 @@ def test_experiment_configs_compose():
 
 def test_closed_loop_chains_keep_the_runs_transforms_overrides():
     """+experiment=closed_loop transforms.calibration_samples=20 runs its estimated chain with
-    l = 20: the chain files set only what makes the chain."""
+    l = 20: the chain files set only the chain, the run's other transforms keys stay."""
     from types import SimpleNamespace
 
     from phase_rl.trainers.closed_loop import with_transforms
@@ -319,54 +319,61 @@ def test_closed_loop_chains_keep_the_runs_transforms_overrides():
     cfg = composed("+experiment=closed_loop", "transforms.calibration_samples=20", "transforms.backend=compile")
     run = SimpleNamespace(artifacts={})
     estimated = with_transforms(cfg, run, cfg.env, "estimated_phase").transforms
-    assert (estimated.name, estimated.phase_key, estimated.estimated) == ("estimated_phase", "phase_est", True)
+    assert estimated.name == "estimated_phase" and estimated.chain[1].samples == 20
+    assert [entry._target_.rsplit(".", 1)[1] for entry in estimated.chain] == [
+        "motion_synthesis", "CalibrationBuffer", "phase_estimator", "sync_observation", "hold_until_observed"]
     assert (estimated.calibration_samples, estimated.backend) == (20, "compile")
     true = with_transforms(cfg, run, cfg.env, "true_phase").transforms
-    assert (true.name, true.phase_key, true.estimated) == ("true_phase", "phase", False)
+    assert true.name == "true_phase" and [entry.phase_key for entry in true.chain] == ["phase"]
 
 
-@pytest.mark.parametrize("hold", [True, False])
-def test_estimated_chains_hold_the_agent_until_observed_unless_told_not_to(hold):
+@pytest.mark.parametrize("chain, arms", [
+    (None, ("true_phase", "estimated_phase")),
+    ("estimated_phase_known_agent", ("true_phase", "estimated_phase_known_agent")),
+])
+def test_the_closed_loop_estimates_with_the_runs_own_chain(chain, arms):
+    from phase_rl.trainers.closed_loop import loop_arms
+
+    cfg = composed("+experiment=closed_loop", *([f"transforms={chain}"] if chain else []))
+    assert tuple(loop_arms(cfg).values()) == arms and tuple(loop_arms(cfg)) == ("true_phase", "estimated_phase")
+
+
+def test_estimated_chains_hold_the_agent_until_observed():
     from types import SimpleNamespace
 
-    from phase_rl.envs.kuramoto import observation_transforms
+    from phase_rl.factories import build_chain
     from phase_rl.trainers.closed_loop import with_transforms
     from phase_rl.transforms.hold import HoldUntilObserved
 
-    cfg = composed("+experiment=closed_loop", f"transforms.hold_until_observed={str(hold).lower()}")
+    cfg = composed("+experiment=closed_loop")
     run = SimpleNamespace(artifacts={})
-    for chain, expected in (("estimated_phase", hold), ("true_phase", False)):
-        transforms = observation_transforms(with_transforms(cfg, run, cfg.env, chain))
+    for chain, expected in (("estimated_phase", True), ("true_phase", False)):
+        transforms = build_chain(with_transforms(cfg, run, cfg.env, chain))
         holds = [t for t in transforms if isinstance(t, HoldUntilObserved)]
         assert len(holds) == int(expected)
         if holds:  # the action of the smallest frequency change, 0.0 rad/s
             assert cfg.env.actions[holds[0].hold] == 0.0 and holds[0].valid_key == "phase_est_valid"
 
 
-@pytest.mark.parametrize("agent_phase, key", [("estimated", None), ("known", "phase")])
-def test_estimated_chains_read_the_agents_own_phase_as_configured(agent_phase, key):
-    from types import SimpleNamespace
-
-    from phase_rl.envs.kuramoto import observation_transforms
-    from phase_rl.trainers.closed_loop import with_transforms
+@pytest.mark.parametrize("chain, key", [("estimated_phase", None), ("estimated_phase_known_agent", "phase")])
+def test_estimated_chains_read_the_agents_own_phase_as_configured(chain, key):
+    from phase_rl.factories import build_chain
     from phase_rl.transforms.sync_observation import SyncObservation
 
-    cfg = composed("+experiment=closed_loop", f"transforms.agent_phase={agent_phase}")
-    run = SimpleNamespace(artifacts={})
-    for chain, expected in (("estimated_phase", key), ("true_phase", None)):
-        sync = [t for t in observation_transforms(with_transforms(cfg, run, cfg.env, chain)) if isinstance(t, SyncObservation)]
-        assert len(sync) == 1 and sync[0].agent_phase_key == expected
+    cfg = composed("+experiment=closed_loop", f"transforms={chain}")
+    sync = [t for t in build_chain(cfg) if isinstance(t, SyncObservation)]
+    assert len(sync) == 1 and sync[0].agent_phase_key == key and sync[0].phase_key == "phase_est"
 
 
 def test_holding_needs_a_zero_action():
     from types import SimpleNamespace
 
-    from phase_rl.envs.kuramoto import observation_transforms
+    from phase_rl.factories import build_chain
     from phase_rl.trainers.closed_loop import with_transforms
 
     cfg = composed("+experiment=closed_loop", "env.actions=[-0.5,0.5]")
     with pytest.raises(PhaseRLError, match=r"env\.actions: holding the frequency needs a Δω = 0 action"):
-        observation_transforms(with_transforms(cfg, SimpleNamespace(artifacts={}), cfg.env, "estimated_phase"))
+        build_chain(with_transforms(cfg, SimpleNamespace(artifacts={}), cfg.env, "estimated_phase"))
 
 
 def test_paired_difference_sees_a_small_cost_that_the_trial_spread_hides():

@@ -2,7 +2,7 @@
 
 import pytest
 import torch
-from test_estimator import untrained
+from helpers import untrained
 from torchrl.envs import Compose, TransformedEnv, check_env_specs
 
 from phase_rl.envs.kuramoto import KuramotoEnv
@@ -26,7 +26,7 @@ def chain_env(batch, estimator, samples=3, backend="torch", agent_phase_key=None
     chain = Compose(
         MotionSynthesis(ALPHA, BETA, noise_m=0.001, seed=1),
         CalibrationBuffer(samples),
-        PhaseEstimator(estimator, samples, backend=backend),
+        PhaseEstimator(estimator, backend=backend),
         SyncObservation(phase_key="phase_est", agent_phase_key=agent_phase_key),
     )
     return TransformedEnv(base, chain)
@@ -118,7 +118,7 @@ def test_motion_synthesis_follows_the_reference_shape():
 
 
 def test_a_known_agent_phase_replaces_only_the_agents_estimate_in_the_observation():
-    """transforms.agent_phase=known: θ_a is the env's, the others' are estimated; the estimates
+    """transforms=estimated_phase_known_agent: θ_a is the env's, the others' are estimated; the estimates
     themselves (and so the phase error of every oscillator) are the same as without it."""
     from phase_rl.transforms.sync_observation import sync_observation
 
@@ -176,27 +176,27 @@ def test_compiled_decision_refuses_another_chain():
     with pytest.raises(PhaseRLError, match="transforms.backend=compile"):
         CompiledDecision(chain_env(1, untrained(), backend="torch"), load_agent(shipped_checkpoint("group1")))
     true_phase = TransformedEnv(KuramotoEnv(batch_size=[1], seed=3, **GROUP1), SyncObservation())
-    with pytest.raises(PhaseRLError, match="estimated_phase chain"):
+    with pytest.raises(PhaseRLError, match=r"cannot fuse transform 0 \(SyncObservation\)"):
         CompiledDecision(true_phase, load_agent(shipped_checkpoint("group1")))
 
 
 def test_the_noise_streams_of_an_env_are_its_own_and_reproducible():
-    """observation_transforms(cfg, seed): the motion's and the phase noise's generators are
+    """build_chain(cfg, seed): the motion's and the phase noise's generators are
     seeded from the env's seed, each with a stream of its own (noise_seed), so none repeats
     the env's draws or another's, and the same seed gives the same streams."""
     from types import SimpleNamespace
 
-    from conftest import composed
+    from helpers import composed
 
-    from phase_rl.envs.kuramoto import observation_transforms
+    from phase_rl.factories import build_chain
     from phase_rl.trainers.closed_loop import with_transforms
     from phase_rl.transforms.phase_noise import PhaseNoise
 
-    cfg = composed("+experiment=closed_loop", "transforms.phase_noise=0.1")
+    cfg = composed("+experiment=closed_loop")
     chain = with_transforms(cfg, SimpleNamespace(artifacts={}), cfg.env, "estimated_phase")
 
     def draws(seed):
-        noisy = [t for t in observation_transforms(chain, seed) if isinstance(t, (MotionSynthesis, PhaseNoise))]
+        noisy = [t for t in build_chain(chain, seed, phase_noise=0.1) if isinstance(t, (MotionSynthesis, PhaseNoise))]
         assert [type(t) for t in noisy] == [MotionSynthesis, PhaseNoise]
         env_stream = torch.randn(400, generator=torch.Generator().manual_seed(seed))
         return [env_stream] + [torch.randn(400, generator=t.generator) for t in noisy]

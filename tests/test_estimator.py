@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 import torch
+from helpers import untrained
 
 from phase_rl.data.windows import gather_windows, window_indices
 from phase_rl.errors import CheckpointError, PhaseRLError
-from phase_rl.modules.config import EstimatorConfig
 from phase_rl.modules.lstm import TrainedEstimator, sincos_to_phase
 from phase_rl.serving.online import OnlinePhaseEstimator
 from phase_rl.serving.step import (
@@ -15,14 +15,6 @@ from phase_rl.serving.step import (
     stream_phases,
     trajectory_features,
 )
-from phase_rl.signal.features import FeatureConfig, Normaliser
-
-
-def untrained(streaming=False, scale="adaptive", window=10, seed=0):
-    torch.manual_seed(seed)
-    config = EstimatorConfig(window=window, hidden_size=16, streaming=streaming, features=FeatureConfig(scale=scale))
-    normaliser = Normaliser(low=-torch.full((6,), 2.0), high=torch.full((6,), 2.0))
-    return TrainedEstimator(config, normaliser, rate=100.0).eval()
 
 
 @pytest.mark.parametrize("streaming", [False, True])

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from conftest import composed, oscillation
+from helpers import composed, oscillation
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 

@@ -16,8 +16,9 @@ from torchrl.envs import check_env_specs
 
 import phase_rl.config  # noqa: F401
 from phase_rl.config import CONF_DIR
-from phase_rl.envs import KuramotoEnv, make_env, observation_transforms
+from phase_rl.envs import KuramotoEnv
 from phase_rl.errors import PhaseRLError
+from phase_rl.factories import build_chain, make_env
 from phase_rl.signal.circular import order_parameter, wrap
 from phase_rl.transforms import SyncObservation
 from phase_rl.transforms.sync_observation import sync_observation
@@ -66,7 +67,7 @@ def test_hydra_instantiate_builds_env(cfg):
     env = instantiate(cfg.env, batch_size=[5])
     assert isinstance(env, KuramotoEnv)
     assert env.batch_size == (5,) and env.m == 8 and env.controlled == 7 and env.name == "group1"
-    assert [type(t).__name__ for t in observation_transforms(cfg)] == ["SyncObservation"]
+    assert [type(t).__name__ for t in build_chain(cfg)] == ["SyncObservation"]
 
 
 # ---------------------------------------------------------------------- dynamics vs scipy
@@ -292,11 +293,10 @@ def test_sync_observation_on_reset_and_step(cfg):
 
 # ---------------------------------------------------------------------- PhaseNoise
 def test_phase_noise_perturbs_what_the_agent_sees_and_not_the_dynamics(cfg):
-    """transforms.phase_noise: SyncObservation reads phase + N(0, σ) (wrapped); the env's own
-    phases, and so its trajectory under the same actions, are those of the exact chain."""
-    cfg.transforms.phase_noise = 0.1
-    noisy = make_env(cfg, batch_size=[64], seed=5)
-    cfg.transforms.phase_noise = 0.0
+    """make_env(phase_noise=σ) (trainer.dqn.phase_noise): SyncObservation reads phase + N(0, σ)
+    (wrapped); the env's own phases, and so its trajectory under the same actions, are those of
+    the exact chain."""
+    noisy = make_env(cfg, batch_size=[64], seed=5, phase_noise=0.1)
     exact = make_env(cfg, batch_size=[64], seed=5)
     action = TensorDict({"action": zero_action(noisy, 64)}, batch_size=[64])
     runs = [env.rollout(30, policy=lambda td: td.update(action)) for env in (noisy, exact)]
@@ -314,8 +314,7 @@ def test_phase_noise_is_not_the_envs_frequency_noise(cfg):
     """The agent's observation noise and the env's process noise are independent draws: a
     generator seeded like the env's would repeat its frequency noise a sample or so apart (the
     DQN's training env is seeded cfg.seed: 407 of these 480 draws did before noise_seed)."""
-    cfg.transforms.phase_noise = 0.1
-    env = make_env(cfg, batch_size=[2])
+    env = make_env(cfg, batch_size=[2], phase_noise=0.1)
     run = env.rollout(30, policy=lambda td: td.update({"action": zero_action(env, 2)}))
     observation_noise = wrap(run["next", "phase_noisy"] - run["next", "phase"]) / 0.1
     mu = torch.tensor(cfg.env.natural_frequencies)

@@ -1,5 +1,12 @@
-"""Environments: the natively batched Kuramoto network and the factory of the full chain."""
+"""Environments: the natively batched Kuramoto network (phase_rl.factories builds it from a config)."""
 
-from phase_rl.envs.kuramoto import KuramotoEnv, make_env, observation_transforms
+__all__ = ["KuramotoEnv"]
 
-__all__ = ["KuramotoEnv", "make_env", "observation_transforms"]
+
+def __getattr__(name: str):
+    # lazy, so that the config schema (phase_rl.envs.config) loads without torch
+    if name == "KuramotoEnv":
+        from phase_rl.envs.kuramoto import KuramotoEnv
+
+        return KuramotoEnv
+    raise AttributeError(name)

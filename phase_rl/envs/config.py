@@ -3,7 +3,13 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from enum import StrEnum
 from typing import Any
+
+
+class Integrator(StrEnum):
+    euler = "euler"
+    rk4 = "rk4"
 
 
 @dataclass
@@ -32,6 +38,6 @@ class KuramotoEnvConfig:
     controlled: int = -1  # index of the agent among the M oscillators (Python-style, -1: last)
     agent_coupled: bool = False  # True: the agent also feels the others (row `controlled` of A)
     dt: float = 0.01
-    integrator: str = "rk4"  # "euler" or "rk4"
+    integrator: Integrator = Integrator.rk4
     control_period: float = 0.1
     episode_length_s: float = 30.0

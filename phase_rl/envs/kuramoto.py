@@ -37,7 +37,7 @@ _TOL = 1e-9
 
 def _plain(value: Any) -> Any:
     if isinstance(value, (DictConfig, ListConfig)):
-        return OmegaConf.to_container(value, resolve=True)
+        return OmegaConf.to_container(value, resolve=True, enum_to_str=True)
     return value
 
 
@@ -73,6 +73,39 @@ def build_adjacency(adjacency: Any, m: int) -> torch.Tensor:
     if not torch.isfinite(a).all():
         raise PhaseRLError("env.adjacency: contains non-finite values")
     return a
+
+
+def _check_timing(m: int, dt, control_period, episode_length_s) -> tuple[int, int]:
+    """Samples per decision and per episode; a one-line PhaseRLError naming the env key otherwise."""
+    if m < 2:
+        raise PhaseRLError("env.natural_frequencies: need at least one uncontrolled oscillator (M >= 2)")
+    if not (isinstance(dt, (int, float)) and dt > 0 and math.isfinite(dt)):
+        raise PhaseRLError(f"env.dt: must be a positive number of seconds, got {dt!r}")
+    samples_per_decision = _whole_multiple(float(control_period), float(dt))
+    if samples_per_decision is None:
+        raise PhaseRLError(
+            f"env.control_period: must be a positive whole multiple of env.dt = {dt}, got {control_period!r}"
+        )
+    episode_samples = _whole_multiple(float(episode_length_s), float(dt))
+    if episode_samples is None or episode_samples % samples_per_decision:
+        raise PhaseRLError(
+            f"env.episode_length_s: must be a positive whole multiple of env.control_period = {control_period}, "
+            f"got {episode_length_s!r}"
+        )
+    return samples_per_decision, episode_samples
+
+
+def _check_dynamics(m: int, controlled, omega_min, omega_max, actions, integrator, sigma_omega) -> None:
+    if not -m <= int(controlled) < m:
+        raise PhaseRLError(f"env.controlled: index {controlled} out of range for M = {m} oscillators")
+    if not omega_min < omega_max:
+        raise PhaseRLError(f"env.omega_min ({omega_min}) must be < env.omega_max ({omega_max})")
+    if len(actions) == 0:
+        raise PhaseRLError("env.actions: the list of frequency changes is empty")
+    if integrator not in ("euler", "rk4"):
+        raise PhaseRLError(f"env.integrator: {integrator!r} is not 'euler' or 'rk4'")
+    if sigma_omega < 0:
+        raise PhaseRLError(f"env.sigma_omega: must be >= 0, got {sigma_omega}")
 
 
 class KuramotoEnv(EnvBase):
@@ -126,31 +159,8 @@ class KuramotoEnv(EnvBase):
         natural = [float(x) for x in _plain(natural_frequencies)]
         actions = [float(x) for x in _plain(actions)]
         m = len(natural) + 1
-        if m < 2:
-            raise PhaseRLError("env.natural_frequencies: need at least one uncontrolled oscillator (M >= 2)")
-        if not (isinstance(dt, (int, float)) and dt > 0 and math.isfinite(dt)):
-            raise PhaseRLError(f"env.dt: must be a positive number of seconds, got {dt!r}")
-        samples_per_decision = _whole_multiple(float(control_period), float(dt))
-        if samples_per_decision is None:
-            raise PhaseRLError(
-                f"env.control_period: must be a positive whole multiple of env.dt = {dt}, got {control_period!r}"
-            )
-        episode_samples = _whole_multiple(float(episode_length_s), float(dt))
-        if episode_samples is None or episode_samples % samples_per_decision:
-            raise PhaseRLError(
-                f"env.episode_length_s: must be a positive whole multiple of env.control_period = {control_period}, "
-                f"got {episode_length_s!r}"
-            )
-        if not -m <= int(controlled) < m:
-            raise PhaseRLError(f"env.controlled: index {controlled} out of range for M = {m} oscillators")
-        if not omega_min < omega_max:
-            raise PhaseRLError(f"env.omega_min ({omega_min}) must be < env.omega_max ({omega_max})")
-        if len(actions) == 0:
-            raise PhaseRLError("env.actions: the list of frequency changes is empty")
-        if integrator not in ("euler", "rk4"):
-            raise PhaseRLError(f"env.integrator: {integrator!r} is not 'euler' or 'rk4'")
-        if sigma_omega < 0:
-            raise PhaseRLError(f"env.sigma_omega: must be >= 0, got {sigma_omega}")
+        samples_per_decision, episode_samples = _check_timing(m, dt, control_period, episode_length_s)
+        _check_dynamics(m, controlled, omega_min, omega_max, actions, integrator, sigma_omega)
         if agent_initial_frequency is None:
             agent_initial_frequency = sum(natural) / len(natural)
         if not omega_min <= agent_initial_frequency <= omega_max:
@@ -174,12 +184,18 @@ class KuramotoEnv(EnvBase):
         self.agent_initial_frequency = float(agent_initial_frequency)
         self.action_values = actions
         self._dtype = dtype
+        self._set_network(adjacency, natural, actions)
+        self._set_specs(batch_size, len(actions))
+        self.rng = torch.Generator(device=self.device)
+        self._set_seed(seed if seed is not None else int(torch.empty((), dtype=torch.int64).random_().item()))
 
+    def _set_network(self, adjacency: Any, natural: list[float], actions: list[float]) -> None:
+        """The coupling matrix, the natural frequencies and the action values, on the env's device."""
+        m, dtype, dev = self.m, self._dtype, self.device
         a = build_adjacency(adjacency, m)
         if not self.agent_coupled:
             a[self.controlled, :] = 0.0
         self.adjacency = a.clone()  # float64, for inspection and reference solvers
-        dev = self.device
         # (A sin θ)_i = Σ_j A_ij sin θ_j  →  sin θ @ (c A)ᵀ
         self._coupling_t = (self.coupling * a).t().contiguous().to(dev, dtype)
         mu = torch.tensor(natural[: self.controlled] + [0.0] + natural[self.controlled :], dtype=dtype)
@@ -189,7 +205,8 @@ class KuramotoEnv(EnvBase):
         self._agent_mask = agent_mask.to(dev)
         self._actions = torch.tensor(actions, dtype=dtype, device=dev)
 
-        b = batch_size
+    def _set_specs(self, b: torch.Size, n_actions: int) -> None:
+        m, dtype, dev = self.m, self._dtype, self.device
         self.observation_spec = Composite(
             phase=Bounded(-math.pi, math.pi, shape=(*b, m), dtype=dtype, device=dev),
             omega=Unbounded(shape=(*b, m), dtype=dtype, device=dev),
@@ -199,7 +216,7 @@ class KuramotoEnv(EnvBase):
             shape=b,
             device=dev,
         )
-        self.action_spec = Categorical(len(actions), shape=b, dtype=torch.int64, device=dev)
+        self.action_spec = Categorical(n_actions, shape=b, dtype=torch.int64, device=dev)
         self.reward_spec = Unbounded(shape=(*b, 1), dtype=dtype, device=dev)
         self.done_spec = Composite(
             done=Categorical(2, shape=(*b, 1), dtype=torch.bool, device=dev),
@@ -208,8 +225,13 @@ class KuramotoEnv(EnvBase):
             shape=b,
             device=dev,
         )
-        self.rng = torch.Generator(device=dev)
-        self._set_seed(seed if seed is not None else int(torch.empty((), dtype=torch.int64).random_().item()))
+
+    def get_extra_state(self) -> dict:
+        """The env's RNG: with it ``state_dict`` / ``load_state_dict`` continue its draws (resume)."""
+        return {"rng": self.rng.get_state()}
+
+    def set_extra_state(self, state: dict) -> None:
+        self.rng.set_state(state["rng"].cpu())
 
     # ------------------------------------------------------------------ dynamics
     def field(self, phase: torch.Tensor, omega: torch.Tensor) -> torch.Tensor:
@@ -298,24 +320,6 @@ class KuramotoEnv(EnvBase):
         return int((self._actions - delta_omega).abs().argmin().item())
 
 
-# ---------------------------------------------------------------------- factory
-def resolve_device(device: Any, key: str = "device") -> torch.device:
-    """``device`` as a ``torch.device``; a one-line PhaseRLError naming ``key`` if it is not one
-    this machine has (a malformed string, or ``cuda`` without CUDA)."""
-    try:
-        dev = torch.device(device if isinstance(device, torch.device) else str(device))
-    except (RuntimeError, TypeError, ValueError):
-        raise PhaseRLError(f"{key}: {device!r} is not a torch device; use 'cpu' or 'cuda' (or 'cuda:N')") from None
-    if dev.type == "cuda":
-        if not torch.cuda.is_available():
-            raise PhaseRLError(f"{key}: {device!r} asked for, but CUDA is not available on this machine; use 'cpu'")
-        if dev.index is not None and dev.index >= torch.cuda.device_count():
-            raise PhaseRLError(f"{key}: {device!r}, but this machine has {torch.cuda.device_count()} CUDA device(s)")
-    elif dev.type != "cpu":
-        raise PhaseRLError(f"{key}: {device!r} is not supported; use 'cpu' or 'cuda' (or 'cuda:N')")
-    return dev
-
-
 def zero_action_index(actions: Sequence[float]) -> int:
     """The index of the action Δω = 0 (hold the frequency), which the baselines and the hold need."""
     actions = [float(a) for a in actions]
@@ -323,88 +327,3 @@ def zero_action_index(actions: Sequence[float]) -> int:
     if abs(actions[index]) > 1e-9:
         raise PhaseRLError(f"env.actions: holding the frequency needs a Δω = 0 action, got {actions}")
     return index
-
-
-def observation_transforms(cfg: DictConfig, seed: int | None = None) -> list:
-    """The transforms between the env and the agent, in order, for an env seeded ``seed``
-    (default ``cfg.seed``): the transforms' noise streams are derived from it (``noise_seed``).
-
-    THE place where the phase-estimation chain goes: when ``cfg.transforms.estimated`` is
-    true, MotionSynthesis -> CalibrationBuffer -> PhaseEstimator are inserted here, before
-    SyncObservation, and SyncObservation reads ``cfg.transforms.phase_key``
-    (``phase_est``) instead of the true ``phase``; ``HoldUntilObserved`` then holds the
-    agent's frequency until every oscillator has an estimate (``transforms.hold_until_observed``);
-    with ``transforms.agent_phase=known`` SyncObservation takes the agent's own phase from ``phase``;
-    ``transforms.phase_noise > 0`` puts PhaseNoise before SyncObservation (the DQN's training env).
-    """
-    from phase_rl.transforms.config import check_agent_phase
-    from phase_rl.transforms.seeding import noise_seed
-    from phase_rl.transforms.sync_observation import SyncObservation
-
-    seed = int(cfg.seed if seed is None else seed)
-    transforms: list = []
-    if cfg.transforms.estimated:
-        from phase_rl.transforms.estimation import estimation_transforms
-
-        transforms += estimation_transforms(cfg, seed)
-    estimator = transforms[-1] if transforms else None  # PhaseEstimator: (phase_est, phase_est_valid)
-    check_agent_phase(cfg.transforms.agent_phase)
-    known = estimator is not None and cfg.transforms.agent_phase == "known"
-    phase_key = cfg.transforms.phase_key
-    if cfg.transforms.phase_noise > 0:
-        from phase_rl.transforms.phase_noise import PhaseNoise
-
-        transforms.append(PhaseNoise(float(cfg.transforms.phase_noise), seed=noise_seed(seed, "phase_noise"),
-                                     in_key=phase_key, out_key=f"{phase_key}_noisy"))
-        phase_key = f"{phase_key}_noisy"
-    transforms.append(SyncObservation(phase_key=phase_key, controlled=int(cfg.env.controlled),
-                                      agent_phase_key="phase" if known else None))
-    if estimator is not None and cfg.transforms.hold_until_observed:
-        from phase_rl.transforms.hold import HoldUntilObserved
-
-        transforms.append(HoldUntilObserved(zero_action_index(cfg.env.actions), valid_key=estimator.out_keys[1]))
-    return transforms
-
-
-def make_env(
-    cfg: DictConfig,
-    batch_size: Sequence[int] | int,
-    device: str | torch.device = "cpu",
-    *,
-    seed: int | None = None,
-):
-    """``KuramotoEnv`` from ``cfg.env`` (via hydra instantiate) + ``observation_transforms(cfg, seed)``,
-    seeded ``seed`` (default ``cfg.seed``): the env's generator and the transforms' noise streams.
-
-    Everything is created on ``device`` (the env's state, specs and RNG; the transforms
-    create their state on the device of the tensordicts they see). An invalid ``device``
-    raises a one-line PhaseRLError naming ``device``.
-    """
-    from hydra.errors import InstantiationException
-    from hydra.utils import instantiate
-    from torchrl.envs import Compose, TransformedEnv
-
-    batch_size = [batch_size] if isinstance(batch_size, int) else list(batch_size)
-    device = resolve_device(device)
-    seed = int(cfg.seed if seed is None else seed)
-    try:
-        base = instantiate(cfg.env, batch_size=batch_size, device=str(device), seed=seed)
-    except InstantiationException as error:
-        if isinstance(error.__cause__, PhaseRLError):
-            raise error.__cause__ from None
-        raise
-    return TransformedEnv(base, Compose(*observation_transforms(cfg, seed)))
-
-
-def make_worker_env(cfg: dict, batch_size: int, device: str, seed: int):
-    """``make_env`` for one worker of a multi-process collector (picklable: a top-level
-    function, used through ``functools.partial`` over a plain config dict).
-
-    ``cfg`` is ``OmegaConf.to_container(cfg, resolve=True)``; ``seed`` the worker's seed: it
-    seeds the env, the transforms' noise (streams derived from it) and the worker's global torch RNG
-    (the exploration of the ε-greedy policy).
-    """
-    torch.manual_seed(int(seed))
-    worker_cfg = OmegaConf.create(cfg)
-    worker_cfg.seed = int(seed)
-    return make_env(worker_cfg, batch_size=[int(batch_size)], device=device, seed=int(seed))

@@ -18,7 +18,7 @@ import scipy.stats
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from phase_rl.envs import make_env
+from phase_rl.factories import make_env
 from phase_rl.modules.qnet import load_agent
 from phase_rl.run import Run
 from phase_rl.signal.circular import circular_error, set_summary
@@ -48,24 +48,31 @@ def with_transforms(cfg: DictConfig, run: Run, env_cfg: DictConfig, transforms: 
 
     out = with_env(cfg, env_cfg)
     if out.transforms.name != transforms:
-        chain = group_option("transforms", transforms, "transforms")
-        out.transforms = OmegaConf.merge(out.transforms, chain)
+        out.transforms = OmegaConf.merge(out.transforms, group_option("transforms", transforms, "transforms"))
     if out.transforms.checkpoint is None:
         out.transforms.checkpoint = run.artifacts.get("estimator_checkpoint")
     return out
 
 
-def group_rollouts(cfg: DictConfig, run: Run, group: str, chains=("true_phase", "estimated_phase")) -> dict:
+def loop_arms(cfg: DictConfig) -> dict[str, str]:
+    """The two arms of the loop and their chains: the true phases, and the run's own chain if it
+    estimates them (``transforms=estimated_phase_known_agent``, a chain of one's own), else
+    ``estimated_phase``."""
+    estimated = cfg.transforms.name if cfg.transforms.name != "true_phase" else "estimated_phase"
+    return {"true_phase": "true_phase", "estimated_phase": estimated}
+
+
+def group_rollouts(cfg: DictConfig, run: Run, group: str) -> dict:
     """The trials of ``group``'s agent (``cfg.trainer.dqn_eval``: trials, duration, seed), one
-    rollout ``[trials, T]`` per transform chain, on the same seeds."""
+    rollout ``[trials, T]`` per arm of :func:`loop_arms`, on the same seeds."""
     ecfg = cfg.trainer.dqn_eval
-    env_cfg = OmegaConf.create(OmegaConf.to_container(group_env_config(cfg, group), resolve=True))
+    env_cfg = OmegaConf.create(OmegaConf.to_container(group_env_config(cfg, group), resolve=True, enum_to_str=True))
     env_cfg.episode_length_s = float(ecfg.duration_s)
     actor = load_agent(checkpoint_for(cfg, run, group), actions=env_cfg.actions)
     rollouts = {}
-    for chain in chains:
+    for arm, chain in loop_arms(cfg).items():
         env = make_env(with_transforms(cfg, run, env_cfg, chain), batch_size=[ecfg.trials], device=cfg.device, seed=ecfg.seed)
-        rollouts[chain] = rollout(env, actor, ecfg.duration_s, ecfg.seed)
+        rollouts[arm] = rollout(env, actor, ecfg.duration_s, ecfg.seed)
     return rollouts
 
 

@@ -91,7 +91,7 @@ class PhaseLockingController(TensorDictModuleBase):
 
 def baseline_env_config(env_cfg: DictConfig, baseline: str) -> DictConfig:
     """The env config a baseline runs in (a copy of ``env_cfg``)."""
-    cfg = OmegaConf.create(OmegaConf.to_container(env_cfg, resolve=True))
+    cfg = OmegaConf.create(OmegaConf.to_container(env_cfg, resolve=True, enum_to_str=True))
     if baseline == "no_agent":
         m = len(cfg.natural_frequencies) + 1
         a = build_adjacency(cfg.adjacency, m)

@@ -23,10 +23,10 @@ training": bit for bit with one collector process).
 from __future__ import annotations
 
 import copy
-import functools
 import logging
 import math
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -45,9 +45,9 @@ from torchrl.modules import EGreedyModule
 from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate
 from torchrl.record.loggers import get_logger
 
-from phase_rl.envs import make_env
-from phase_rl.envs.kuramoto import make_worker_env, resolve_device
+from phase_rl.device import resolve_device
 from phase_rl.errors import PhaseRLError
+from phase_rl.factories import make_env, worker_env_fns
 from phase_rl.modules.qnet import make_qvalue_actor, save_agent
 from phase_rl.run import Run
 from phase_rl.trainers.checkpointing import (
@@ -105,7 +105,7 @@ def validate(env, actor, duration_s: float, seed: int) -> float:
     return time_averaged_r(rollout(env, actor, duration_s, seed)).mean().item()
 
 
-def _logger(kind: str, run: Run):
+def _logger(kind: str | None, run: Run):
     if not kind:
         return None
     if kind == "tensorboard":
@@ -114,7 +114,7 @@ def _logger(kind: str, run: Run):
         except ImportError:
             log.warning("tensorboard is not installed: logging to CSV")
             kind = "csv"
-    return get_logger(kind, logger_name=str(run.path("logs")), experiment_name="dqn")
+    return get_logger(str(kind), logger_name=str(run.path("logs")), experiment_name="dqn")
 
 
 def worker_seeds(seed: int, num_collectors: int) -> list[int]:
@@ -145,10 +145,8 @@ def make_collector(cfg: DictConfig, env, policy, device: torch.device, done_fram
     n = int(dcfg.num_collectors)
     if n == 1:
         return Collector(env, policy, **common)
-    # picklable env constructors: a top-level function over a plain dict (no DictConfig, no lambda)
-    plain = OmegaConf.to_container(cfg, resolve=True)
-    fns = [functools.partial(make_worker_env, plain, dcfg.num_envs // n, str(device), s)
-           for s in worker_seeds(cfg.seed + done_frames, n)]
+    fns = worker_env_fns(cfg, dcfg.num_envs // n, device, worker_seeds(cfg.seed + done_frames, n),
+                         float(dcfg.phase_noise))
     return Collector(fns, policy, num_collectors=n, sync=True, cat_results=0,
                      num_threads=int(dcfg.collector_threads) if dcfg.collector_threads else None, **common)
 
@@ -156,37 +154,15 @@ def make_collector(cfg: DictConfig, env, policy, device: torch.device, done_fram
 # what a DQN training state belongs to (a resumed run must have the same)
 STATE_SECTIONS = ["seed", "data", "model", "env", "transforms", "trainer.dqn"]
 
-# the per-env state phase_rl's transforms keep outside the tensordict (transforms/estimation.py);
-# SyncObservation is stateless
-TRANSFORM_STATE = {
-    "MotionSynthesis": ("generator",),
-    "PhaseNoise": ("generator",),
-    "CalibrationBuffer": ("buffer", "count", "calibration"),
-    "PhaseEstimator": ("state",),
-}
-
-
 def env_state(env) -> dict:
-    """What an env of ``make_env`` holds besides its tensordict: the Kuramoto RNG and the
-    transforms' per-env state (calibration buffers, LSTM states, motion noise RNG)."""
-    transforms = []
-    for transform in env.transform:
-        names = TRANSFORM_STATE.get(type(transform).__name__, ())
-        values = {name: getattr(transform, name) for name in names}
-        transforms.append({
-            "generators": {n: v.get_state() for n, v in values.items() if isinstance(v, torch.Generator)},
-            "values": {n: copy.deepcopy(v) for n, v in values.items() if not isinstance(v, torch.Generator)},
-        })
-    return {"rng": env.base_env.rng.get_state(), "transforms": transforms}
+    """What an env of ``make_env`` holds besides its tensordict, as TorchRL state: the
+    Kuramoto env's RNG (its ``state_dict``) and the transforms' per-env state (the chain's)."""
+    return {"base": env.base_env.state_dict(), "chain": env.state_dict()}
 
 
 def load_env_state(env, state: dict) -> None:
-    env.base_env.rng.set_state(state["rng"].cpu())
-    for transform, saved in zip(env.transform, state["transforms"]):
-        for name, generator_state in saved["generators"].items():
-            getattr(transform, name).set_state(generator_state.cpu())
-        for name, value in saved["values"].items():
-            setattr(transform, name, value)
+    env.base_env.load_state_dict(state["base"])
+    env.load_state_dict(state["chain"])
 
 
 def collection_state(collector, envs: dict) -> dict:
@@ -247,176 +223,202 @@ def save_due(frames: int, batch_frames: int, dcfg: DictConfig) -> bool:
     return every > 0 and (frames // every > (frames - batch_frames) // every or frames >= dcfg.total_frames)
 
 
-def train_dqn(cfg: DictConfig, run: Run) -> Path:
-    """Train a DQN agent on ``cfg.env``; writes ``dqn/agent.pt`` (and ``trainer.dqn.checkpoint``)."""
-    dcfg = cfg.trainer.dqn
-    device = resolve_device(cfg.device)
-    num_collectors = int(dcfg.num_collectors)
-    if num_collectors < 1 or dcfg.num_envs % num_collectors:
-        raise PhaseRLError(
-            f"trainer.dqn.num_collectors: {dcfg.num_collectors} must be >= 1 and divide num_envs ({dcfg.num_envs})"
-        )
-    torch.manual_seed(cfg.seed)
-    # the training env sees the phases with trainer.dqn.phase_noise; validation the exact ones
-    train_cfg = OmegaConf.merge(cfg, {"transforms": {"phase_noise": float(dcfg.phase_noise)}})
-    env = make_env(train_cfg, batch_size=[dcfg.num_envs], device=device, seed=cfg.seed)
-    base = env.base_env
-    k = base.samples_per_decision
+def check_batches(dcfg: DictConfig, samples_per_decision: int) -> None:
+    """``num_collectors`` divides ``num_envs``, and a batch is ``num_envs`` x whole decisions."""
+    n, k = int(dcfg.num_collectors), samples_per_decision
+    if n < 1 or dcfg.num_envs % n:
+        raise PhaseRLError(f"trainer.dqn.num_collectors: {dcfg.num_collectors} must be >= 1 and divide num_envs ({dcfg.num_envs})")
     if dcfg.frames_per_batch % dcfg.num_envs or (dcfg.frames_per_batch // dcfg.num_envs) % k:
         raise PhaseRLError(
             f"trainer.dqn.frames_per_batch: {dcfg.frames_per_batch} must be num_envs ({dcfg.num_envs}) x a multiple "
             f"of the {k} samples of a decision"
         )
-    if dcfg.target_update not in ("soft", "hard"):
-        raise PhaseRLError(f"trainer.dqn.target_update: {dcfg.target_update!r} is not 'soft' or 'hard'")
-    decisions_per_batch = dcfg.frames_per_batch // k
-    updates_per_batch = max(1, round(dcfg.replay_ratio * decisions_per_batch / dcfg.batch_size))
 
-    # --- modules: greedy actor, exploration, loss, target updater, optimiser
-    # (all on ``device``: the actor, the exploration's eps buffers, the loss and its target net)
-    n_actions = len(base.action_values)
+
+@dataclass
+class DQNModules:
+    """The greedy actor, its ε-greedy exploration, the loss with its target network and updater, the optimiser."""
+
+    actor: torch.nn.Module
+    greedy: EGreedyModule
+    loss: DQNLoss
+    target_updater: SoftUpdate | HardUpdate
+    optimizer: torch.optim.Optimizer
+
+    @property
+    def policy(self) -> TensorDictSequential:
+        return TensorDictSequential(self.actor, self.greedy)
+
+    def update(self, sample: TensorDictBase, max_grad_norm: float) -> torch.Tensor:
+        """One gradient step of the DQN loss on ``sample``, then the target network's update."""
+        loss = self.loss(sample)["loss"]
+        self.optimizer.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.loss.parameters(), max_grad_norm)
+        self.optimizer.step()
+        self.target_updater.step()
+        return loss.detach()
+
+
+def make_dqn_modules(dcfg: DictConfig, env, device: torch.device) -> DQNModules:
+    """The modules of ``trainer.dqn`` for ``env``'s actions, all on ``device``."""
+    n_actions = len(env.base_env.action_values)
     actor = make_qvalue_actor(n_actions, dcfg.hidden_sizes, spec=Categorical(n_actions, device=device)).to(device)
     greedy = EGreedyModule(
         # unbatched with several workers: their envs hold num_envs / N envs, not num_envs
-        env.action_spec if num_collectors == 1 else Categorical(n_actions, device=device),
+        env.action_spec if int(dcfg.num_collectors) == 1 else Categorical(n_actions, device=device),
         eps_init=float(dcfg.eps_init),
         eps_end=float(dcfg.eps_end),
         annealing_num_steps=dcfg.annealing_frames,
     ).to(device)
-    policy = TensorDictSequential(actor, greedy)
-    loss_module = DQNLoss(
-        actor,
-        loss_function=dcfg.loss_function,
-        delay_value=True,
-        double_dqn=dcfg.double_dqn,
-        action_space="categorical",
-    )
-    loss_module.make_value_estimator(gamma=dcfg.gamma)
-    loss_module.to(device)
+    loss = DQNLoss(actor, loss_function=str(dcfg.loss_function), delay_value=True, double_dqn=dcfg.double_dqn,
+                   action_space="categorical")
+    loss.make_value_estimator(gamma=dcfg.gamma)
+    loss.to(device)
     if dcfg.target_update == "soft":
-        target_updater = SoftUpdate(loss_module, tau=dcfg.tau)
+        target_updater = SoftUpdate(loss, tau=dcfg.tau)
     else:
-        target_updater = HardUpdate(loss_module, value_network_update_interval=dcfg.hard_update_interval)
-    optimizer = torch.optim.Adam(loss_module.parameters(), lr=dcfg.lr)
+        target_updater = HardUpdate(loss, value_network_update_interval=dcfg.hard_update_interval)
+    return DQNModules(actor, greedy, loss, target_updater, torch.optim.Adam(loss.parameters(), lr=dcfg.lr))
 
-    # --- resume: the training state of the interrupted run, if asked for and there is one
-    state_path = training_state_path(cfg, run.dir, "dqn")
-    resumed = load_training_state(state_path, device) if cfg.resume and state_path.is_file() else None
-    if resumed is not None:
-        check_config(state_path, resumed["config"], cfg)
 
-    # --- data: collector over the batched env, replay buffer of decision transitions
-    done_frames = resumed["progress"]["frames"] if resumed is not None else 0
-    collector = make_collector(train_cfg, env, policy, device, done_frames=done_frames)
-    replay_buffer = TensorDictReplayBuffer(
-        storage=LazyTensorStorage(dcfg.buffer_size, device=device),
-        sampler=RandomSampler(),
-        batch_size=dcfg.batch_size,
-    )
-    logger = _logger(dcfg.logger, run)
-    validation_env = None
-    if dcfg.eval_every_frames:
-        # validation episodes last eval_duration_s whatever env.episode_length_s training uses
-        val_cfg = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
-        val_cfg.env.episode_length_s = float(dcfg.eval_duration_s)
-        validation_env = make_env(val_cfg, batch_size=[dcfg.eval_trials], device=device, seed=dcfg.eval_seed)
+def make_validation_env(cfg: DictConfig, device: torch.device):
+    """The envs of the validation rollouts (``eval_trials`` of ``eval_duration_s``, exact phases), or None."""
+    dcfg = cfg.trainer.dqn
+    if not dcfg.eval_every_frames:
+        return None
+    # validation episodes last eval_duration_s whatever env.episode_length_s training uses
+    val_cfg = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True, enum_to_str=True))
+    val_cfg.env.episode_length_s = float(dcfg.eval_duration_s)
+    return make_env(val_cfg, batch_size=[dcfg.eval_trials], device=device, seed=dcfg.eval_seed)
 
-    # everything a training state holds (save_dqn_state / restore_dqn_state)
-    modules = {"loss": loss_module, "optimizer": optimizer, "target_updater": target_updater,
-               "exploration": greedy, "replay_buffer": replay_buffer}
-    envs = {"train": env, "validation": validation_env}
-    counters = {"frames": 0, "updates": 0, "batches": 0, "next_eval": dcfg.eval_every_frames, "r_recent": float("nan"),
-                "best": {"r": -math.inf, "frames": 0, "state_dict": None}}
-    if resumed is not None:
-        counters = restore_dqn_state(resumed, modules, logger, collector, envs)
-        log.info("dqn %s: resumed from %s at %d frames", base.name, state_path, counters["frames"])
-    frames, updates, next_eval = counters["frames"], counters["updates"], counters["next_eval"]
-    best, r_recent = counters["best"], counters["r_recent"]
 
-    start = time.perf_counter()
-    progress = tqdm.tqdm(total=dcfg.total_frames, initial=frames, disable=not cfg.progress, desc=f"dqn {base.name}",
-                         unit="frame")
-    for i, data in enumerate(collector, start=counters["batches"]):  # (a resumed finished run: none left)
-        if data.batch_dims != 2:  # [workers, envs per worker, T] if a backend stacks the workers
-            data = data.reshape(-1, data.shape[-1])
-        frames += data.numel()
-        progress.update(data.numel())
-        transitions = decision_transitions(data, k)
-        replay_buffer.extend(transitions.reshape(-1))
-        greedy.step(data.numel())
+def log_batch(logger, counters: dict, greedy: EGreedyModule, losses: list, fps: float) -> None:
+    frames = counters["frames"]
+    logger.log_scalar("train/r_mean", counters["r_recent"], step=frames)
+    logger.log_scalar("train/epsilon", greedy.eps.item(), step=frames)
+    logger.log_scalar("train/updates", counters["updates"], step=frames)
+    logger.log_scalar("train/fps", fps, step=frames)
+    if losses:
+        logger.log_scalar("train/loss", torch.stack(losses).mean().item(), step=frames)
 
-        losses = []
-        if frames >= dcfg.init_random_frames:
-            for _ in range(updates_per_batch):
-                sample = replay_buffer.sample()
-                loss = loss_module(sample)["loss"]
-                optimizer.zero_grad()
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(loss_module.parameters(), dcfg.max_grad_norm)
-                optimizer.step()
-                target_updater.step()
-                losses.append(loss.detach())
-                updates += 1
 
-        r_recent = transitions["next", "reward"].mean().item()
-        if logger is not None and i % dcfg.log_every == 0:
-            logger.log_scalar("train/r_mean", r_recent, step=frames)
-            logger.log_scalar("train/epsilon", greedy.eps.item(), step=frames)
-            logger.log_scalar("train/updates", updates, step=frames)
-            logger.log_scalar("train/fps", (frames - done_frames) / (time.perf_counter() - start), step=frames)
-            if losses:
-                logger.log_scalar("train/loss", torch.stack(losses).mean().item(), step=frames)
-        if validation_env is not None and (frames >= next_eval or frames >= dcfg.total_frames):
-            next_eval += dcfg.eval_every_frames
-            r_val = validate(validation_env, actor, dcfg.eval_duration_s, dcfg.eval_seed)
-            if r_val > best["r"]:
-                best = {"r": r_val, "frames": frames, "state_dict": copy.deepcopy(actor.state_dict())}
-            if logger is not None:
-                logger.log_scalar("eval/r_mean", r_val, step=frames)
-            log.info("dqn %s: %d frames, validation <r> = %.4f (best %.4f at %d)", base.name, frames, r_val,
-                     best["r"], best["frames"])
-        progress.set_postfix(r=f"{r_recent:.3f}", eps=f"{greedy.eps.item():.2f}")
-        collector.update_policy_weights_()
-        if save_due(frames, data.numel(), dcfg):
-            counters = {"frames": frames, "updates": updates, "batches": i + 1, "next_eval": next_eval,
-                        "r_recent": r_recent, "best": best}
-            save_dqn_state(state_path, cfg, counters, modules, logger, collector, envs)
-    progress.close()
-    collector.shutdown()
-    seconds = time.perf_counter() - start
+def validate_and_keep_best(counters: dict, validation_env, actor, dcfg: DictConfig, logger, name: str) -> None:
+    """Validate the greedy actor; keep its weights in ``counters["best"]`` if its ⟨r⟩ is the best yet."""
+    counters["next_eval"] += dcfg.eval_every_frames
+    r_val = validate(validation_env, actor, dcfg.eval_duration_s, dcfg.eval_seed)
+    best = counters["best"]
+    if r_val > best["r"]:
+        counters["best"] = best = {"r": r_val, "frames": counters["frames"], "state_dict": copy.deepcopy(actor.state_dict())}
+    if logger is not None:
+        logger.log_scalar("eval/r_mean", r_val, step=counters["frames"])
+    log.info("dqn %s: %d frames, validation <r> = %.4f (best %.4f at %d)", name, counters["frames"], r_val,
+             best["r"], best["frames"])
+
+
+def save_trained_agent(cfg: DictConfig, run: Run, actor, base, counters: dict) -> Path:
+    """The best validated agent (else the last) in ``dqn/agent_<env>.pt`` (and ``trainer.dqn.checkpoint``)."""
+    dcfg, best = cfg.trainer.dqn, counters["best"]
     if best["state_dict"] is not None:
         actor.load_state_dict(best["state_dict"])  # the agent with the best validation <r>
-
-    extra = {"frames": frames, "seed": int(cfg.seed), "saved_at_frames": best["frames"] or frames,
+    extra = {"frames": counters["frames"], "seed": int(cfg.seed), "saved_at_frames": best["frames"] or counters["frames"],
              "validation_r_mean": best["r"] if best["state_dict"] is not None else None}
     checkpoint = dict(
         actions=base.action_values,
         hidden_sizes=dcfg.hidden_sizes,
         env_name=base.name,
-        env_config=OmegaConf.to_container(cfg.env, resolve=True),
-        trainer_config=OmegaConf.to_container(dcfg, resolve=True),
+        env_config=OmegaConf.to_container(cfg.env, resolve=True, enum_to_str=True),
+        trainer_config=OmegaConf.to_container(dcfg, resolve=True, enum_to_str=True),
         extra=extra,
     )
     path = save_agent(run.path("dqn", f"agent_{base.name}.pt"), actor, **checkpoint)
     if dcfg.checkpoint:
         log.info("checkpoint copied to %s", save_agent(dcfg.checkpoint, actor, **checkpoint))
     run.artifacts.setdefault("dqn_checkpoints", {})[base.name] = path
-    run.record(
-        {
-            "dqn": {
-                base.name: {
-                    "frames": frames,
-                    "decisions": frames // k,
-                    "updates": updates,
-                    "num_collectors": num_collectors,
-                    "train_seconds": round(seconds, 2),
-                    "final_train_r_mean": r_recent if math.isfinite(r_recent) else None,
-                    "validation_r_mean": extra["validation_r_mean"],
-                    "saved_at_frames": extra["saved_at_frames"],
-                    "checkpoint": str(path),
-                }
-            }
-        }
-    )
-    log.info("dqn %s: %d frames in %.1f s, checkpoint %s", base.name, frames, seconds, path)
+    return path
+
+
+def record_training(run: Run, cfg: DictConfig, base, counters: dict, seconds: float, path: Path) -> None:
+    r_recent, best = counters["r_recent"], counters["best"]
+    run.record({"dqn": {base.name: {
+        "frames": counters["frames"],
+        "decisions": counters["frames"] // base.samples_per_decision,
+        "updates": counters["updates"],
+        "num_collectors": int(cfg.trainer.dqn.num_collectors),
+        "train_seconds": round(seconds, 2),
+        "final_train_r_mean": r_recent if math.isfinite(r_recent) else None,
+        "validation_r_mean": best["r"] if best["state_dict"] is not None else None,
+        "saved_at_frames": best["frames"] or counters["frames"],
+        "checkpoint": str(path),
+    }}})
+    log.info("dqn %s: %d frames in %.1f s, checkpoint %s", base.name, counters["frames"], seconds, path)
+
+
+def train_dqn(cfg: DictConfig, run: Run) -> Path:
+    """Train a DQN agent on ``cfg.env``; writes ``dqn/agent.pt`` (and ``trainer.dqn.checkpoint``).
+
+    TorchRL's DQN loop: collect → keep the decision transitions → extend the replay buffer →
+    n updates (each with its target update) → log → validate → update the collector's policy.
+    """
+    dcfg = cfg.trainer.dqn
+    device = resolve_device(cfg.device)
+    torch.manual_seed(cfg.seed)
+    # the training env sees the phases with trainer.dqn.phase_noise; validation the exact ones
+    env = make_env(cfg, batch_size=[dcfg.num_envs], device=device, seed=cfg.seed, phase_noise=float(dcfg.phase_noise))
+    base, k = env.base_env, env.base_env.samples_per_decision
+    check_batches(dcfg, k)
+    updates_per_batch = max(1, round(dcfg.replay_ratio * (dcfg.frames_per_batch // k) / dcfg.batch_size))
+    dqn = make_dqn_modules(dcfg, env, device)
+
+    state_path = training_state_path(cfg, run.dir, "dqn")
+    resumed = load_training_state(state_path, device) if cfg.resume and state_path.is_file() else None
+    if resumed is not None:
+        check_config(state_path, resumed["config"], cfg)
+    done_frames = resumed["progress"]["frames"] if resumed is not None else 0
+    collector = make_collector(cfg, env, dqn.policy, device, done_frames=done_frames)
+    replay_buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(dcfg.buffer_size, device=device),
+                                           sampler=RandomSampler(), batch_size=dcfg.batch_size)
+    logger = _logger(dcfg.logger, run)
+    validation_env = make_validation_env(cfg, device)
+    # everything a training state holds (save_dqn_state / restore_dqn_state)
+    modules = {"loss": dqn.loss, "optimizer": dqn.optimizer, "target_updater": dqn.target_updater,
+               "exploration": dqn.greedy, "replay_buffer": replay_buffer}
+    envs = {"train": env, "validation": validation_env}
+    counters = {"frames": 0, "updates": 0, "batches": 0, "next_eval": dcfg.eval_every_frames, "r_recent": float("nan"),
+                "best": {"r": -math.inf, "frames": 0, "state_dict": None}}
+    if resumed is not None:
+        counters = restore_dqn_state(resumed, modules, logger, collector, envs)
+        log.info("dqn %s: resumed from %s at %d frames", base.name, state_path, counters["frames"])
+
+    start = time.perf_counter()
+    progress = tqdm.tqdm(total=dcfg.total_frames, initial=counters["frames"], disable=not cfg.progress,
+                         desc=f"dqn {base.name}", unit="frame")
+    for i, data in enumerate(collector, start=counters["batches"]):  # (a resumed finished run: none left)
+        if data.batch_dims != 2:  # [workers, envs per worker, T] if a backend stacks the workers
+            data = data.reshape(-1, data.shape[-1])
+        counters["frames"] += data.numel()
+        progress.update(data.numel())
+        transitions = decision_transitions(data, k)
+        replay_buffer.extend(transitions.reshape(-1))
+        dqn.greedy.step(data.numel())
+
+        losses = []
+        if counters["frames"] >= dcfg.init_random_frames:
+            losses = [dqn.update(replay_buffer.sample(), dcfg.max_grad_norm) for _ in range(updates_per_batch)]
+            counters["updates"] += len(losses)
+        counters["r_recent"] = transitions["next", "reward"].mean().item()
+        if logger is not None and i % dcfg.log_every == 0:
+            log_batch(logger, counters, dqn.greedy, losses, (counters["frames"] - done_frames) / (time.perf_counter() - start))
+        if validation_env is not None and (counters["frames"] >= counters["next_eval"] or counters["frames"] >= dcfg.total_frames):
+            validate_and_keep_best(counters, validation_env, dqn.actor, dcfg, logger, base.name)
+        progress.set_postfix(r=f"{counters['r_recent']:.3f}", eps=f"{dqn.greedy.eps.item():.2f}")
+        collector.update_policy_weights_()
+        if save_due(counters["frames"], data.numel(), dcfg):
+            counters["batches"] = i + 1
+            save_dqn_state(state_path, cfg, dict(counters), modules, logger, collector, envs)
+    progress.close()
+    collector.shutdown()
+    seconds = time.perf_counter() - start
+    path = save_trained_agent(cfg, run, dqn.actor, base, counters)
+    record_training(run, cfg, base, counters, seconds, path)
     return path

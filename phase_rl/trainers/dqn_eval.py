@@ -19,8 +19,8 @@ from torchrl.data import Categorical
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from phase_rl.envs import make_env
-from phase_rl.envs.kuramoto import resolve_device
+from phase_rl.device import resolve_device
+from phase_rl.factories import make_env, observed_phase_key
 from phase_rl.errors import PhaseRLError
 from phase_rl.modules.qnet import load_agent, shipped_checkpoint
 from phase_rl.run import Run
@@ -80,8 +80,8 @@ def group_env_config(cfg: DictConfig, group: str) -> DictConfig:
 
 def with_env(cfg: DictConfig, env_cfg: DictConfig) -> DictConfig:
     """A resolved copy of ``cfg`` with ``env_cfg`` as its env."""
-    out = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
-    out.env = OmegaConf.create(OmegaConf.to_container(env_cfg, resolve=True))
+    out = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True, enum_to_str=True))
+    out.env = OmegaConf.create(OmegaConf.to_container(env_cfg, resolve=True, enum_to_str=True))
     return out
 
 
@@ -97,47 +97,53 @@ def checkpoint_for(cfg: DictConfig, run: Run, group: str) -> Path:
 
 
 def evaluate_agents(cfg: DictConfig, run: Run) -> dict:
+    """The ``dqn_eval`` stage: every group's agent and the baselines on the same seeds (results.json, figure)."""
     ecfg = cfg.trainer.dqn_eval
     device = resolve_device(cfg.device)
     results: dict = {}
     curves: dict = {}
+    phase_key = "phase"
     for group in ecfg.groups:
-        env_cfg = OmegaConf.create(OmegaConf.to_container(group_env_config(cfg, group), resolve=True))
+        env_cfg = OmegaConf.create(OmegaConf.to_container(group_env_config(cfg, group), resolve=True, enum_to_str=True))
         env_cfg.episode_length_s = float(ecfg.duration_s)
         path = checkpoint_for(cfg, run, group)
         actor = load_agent(path, actions=env_cfg.actions, spec=Categorical(len(env_cfg.actions), device=device))
         actor = actor.to(device)  # checkpoints hold CPU weights
-        entries = {"dqn": (with_env(cfg, env_cfg), actor, False)}
-        for name in ecfg.baselines:
-            variant = baseline_env_config(env_cfg, name)
-            policy = baseline_policy(name, variant, phase_key=cfg.transforms.phase_key,
-                                     gain=ecfg.phase_locking_gain, tau_s=ecfg.phase_locking_tau_s)
-            entries[name] = (with_env(cfg, variant), policy, name == "no_agent")
         group_results = {"checkpoint": str(path), "baselines": {}}
         curves[group] = {}
-        for name, (run_cfg, policy, others_only) in entries.items():
-            env = make_env(run_cfg, batch_size=[ecfg.trials], device=device, seed=ecfg.seed)
-            base = env.base_env
-            trajectory = rollout(env, policy, ecfg.duration_s, ecfg.seed)
-            per_trial = time_averaged_r(trajectory, others_only=others_only, controlled=base.controlled).cpu()
-            summary = set_summary(per_trial)
-            entry = {"r_mean": summary["mean"], "r_std": summary["std"], "r_trials": per_trial.tolist()}
+        for name in ["dqn", *ecfg.baselines]:
+            variant = env_cfg if name == "dqn" else baseline_env_config(env_cfg, name)
+            env = make_env(with_env(cfg, variant), batch_size=[ecfg.trials], device=device, seed=ecfg.seed)
+            phase_key = observed_phase_key(env)
+            policy = actor if name == "dqn" else baseline_policy(
+                name, variant, phase_key=phase_key, gain=ecfg.phase_locking_gain, tau_s=ecfg.phase_locking_tau_s)
+            entry, curves[group][name] = evaluate_policy(env, policy, ecfg, others_only=name == "no_agent")
             if name == "dqn":
                 group_results["dqn"] = entry
             else:
                 group_results["baselines"][name] = entry
-            phase = trajectory["next", "phase"]
-            r_t = order_parameter(phase[..., base.others]) if others_only else trajectory["next", "r"][..., 0]
-            a = base.controlled
-            rate = wrap(phase[..., a] - trajectory["phase"][..., a]) / base.dt  # dθ_a/dt, coupling included
-            curves[group][name] = {"r": r_t[0].cpu().numpy(), "omega_a": None if others_only else rate[0].cpu().numpy()}
-            log.info("dqn_eval %s %s: <r> = %.4f ± %.4f", group, name, summary["mean"], summary["std"])
+            log.info("dqn_eval %s %s: <r> = %.4f ± %.4f", group, name, entry["r_mean"], entry["r_std"])
         results[group] = group_results
     run.record({"groups": results, "dqn_eval": {"trials": ecfg.trials, "duration_s": ecfg.duration_s,
-                                                "seed": ecfg.seed, "phase_key": cfg.transforms.phase_key}})
+                                                "seed": ecfg.seed, "phase_key": phase_key}})
     if ecfg.figure:
         _figure(curves, run.path("dqn_eval.png"), dt=float(cfg.env.dt))
     return results
+
+
+def evaluate_policy(env, policy, ecfg: DictConfig, others_only: bool) -> tuple[dict, dict]:
+    """⟨r⟩ of ``policy`` over the trials of ``env`` (its results entry) and the curves of trial 0."""
+    base = env.base_env
+    trajectory = rollout(env, policy, ecfg.duration_s, ecfg.seed)
+    per_trial = time_averaged_r(trajectory, others_only=others_only, controlled=base.controlled).cpu()
+    summary = set_summary(per_trial)
+    entry = {"r_mean": summary["mean"], "r_std": summary["std"], "r_trials": per_trial.tolist()}
+    phase = trajectory["next", "phase"]
+    r_t = order_parameter(phase[..., base.others]) if others_only else trajectory["next", "r"][..., 0]
+    a = base.controlled
+    rate = wrap(phase[..., a] - trajectory["phase"][..., a]) / base.dt  # dθ_a/dt, coupling included
+    curve = {"r": r_t[0].cpu().numpy(), "omega_a": None if others_only else rate[0].cpu().numpy()}
+    return entry, curve
 
 
 def _figure(curves: dict, path: Path, dt: float) -> None:

@@ -1,50 +1,51 @@
-"""Config schema of the transforms group: the chain between the env and the agent."""
+"""Config schema of the transforms group: the chain between the env and the agent.
+
+``chain`` is a list of ``_target_`` entries that ``phase_rl.factories.build_chain``
+instantiates in order (phase_rl/conf/transforms/*.yaml); the other keys are the settings
+the chain's builders read (the reference motion, the calibration buffer's length, the
+estimator's checkpoint and backend).
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-
-from phase_rl.errors import PhaseRLError
-
-AGENT_PHASES = ("estimated", "known")
+from enum import StrEnum
+from typing import Any
 
 
-def check_agent_phase(value: str) -> None:
-    """``transforms.agent_phase`` is one of AGENT_PHASES (a one-line error otherwise)."""
-    if value not in AGENT_PHASES:
-        raise PhaseRLError(f"transforms.agent_phase: must be one of {list(AGENT_PHASES)}, got {value!r}")
+class Backend(StrEnum):
+    """How PhaseEstimator runs the streaming step (phase_rl.serving.backends.step_function)."""
+
+    torch = "torch"
+    compile = "compile"
+    onnxruntime = "onnxruntime"
+
+
+class LengthUnit(StrEnum):
+    m = "m"
+    cm = "cm"
+    mm = "mm"
 
 
 @dataclass
 class MotionConfig:
     reference: str = "test:0"  # a recording path, or "<split>:<index>" of the dataset
     noise: float = 0.1  # the paper's sigma = 0.1, in the unit of its Vicon data (mm)
-    noise_unit: str = "mm"
+    noise_unit: LengthUnit = LengthUnit.mm
+
+
+def true_phase_chain() -> list[Any]:
+    """The shipped default chain (conf/transforms/true_phase.yaml): the observation of the true phases."""
+    return [{"_target_": "phase_rl.factories.sync_observation", "phase_key": "phase"}]
 
 
 @dataclass
 class TransformsConfig:
-    """Which phases the agent sees: ``phase`` (true) or ``phase_est`` (estimated from motion)."""
+    """Which phases the agent sees, as a chain of transforms (phase_rl/conf/transforms)."""
 
     name: str = "true_phase"
-    phase_key: str = "phase"
-    estimated: bool = False  # add MotionSynthesis -> CalibrationBuffer -> PhaseEstimator
+    chain: list[Any] = field(default_factory=true_phase_chain)
     motion: MotionConfig = field(default_factory=MotionConfig)
-    calibration_samples: int = 3
+    calibration_samples: int = 3  # the CalibrationBuffer's l (the paper's closed loop: 3)
     checkpoint: str | None = None  # estimator checkpoint; None: the shipped one
-    backend: str = "torch"  # how PhaseEstimator runs the step: torch, compile or onnxruntime (docs/export.md)
-    # estimated chains: the agent's frequency is held until every oscillator has an estimate
-    # (phase_rl/transforms/hold.py); false: it acts on the placeholder 0 of the warm-up
-    hold_until_observed: bool = True
-    # estimated chains: the agent's own phase is "estimated" from its motion like the others'
-    # (the paper's closed loop, the default) or "known", read from the env as a virtual agent
-    # knows its own phase (docs/decisions.md, "The agent's own phase")
-    agent_phase: str = "estimated"
-    # std (rad) of Gaussian noise on the phases SyncObservation reads (PhaseNoise); the DQN's
-    # training env takes it from trainer.dqn.phase_noise, every other env keeps 0
-    phase_noise: float = 0.0
-
-    def __post_init__(self) -> None:
-        check_agent_phase(self.agent_phase)
-        if self.phase_noise < 0:
-            raise PhaseRLError(f"transforms.phase_noise: must be >= 0 rad, got {self.phase_noise!r}")
+    backend: Backend = Backend.torch

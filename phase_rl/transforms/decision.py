@@ -68,6 +68,34 @@ class DecisionGraph(torch.nn.Module):
         return action, observation, self.layout.pack(state)
 
 
+FUSABLE = (MotionSynthesis, CalibrationBuffer, PhaseEstimator, SyncObservation, HoldUntilObserved)
+
+
+def fusable_chain(transforms: list) -> tuple:
+    """``(synthesis, buffer, estimator, sync, hold or None)`` of a chain the graph can fuse:
+    MotionSynthesis -> CalibrationBuffer -> PhaseEstimator -> SyncObservation [-> HoldUntilObserved],
+    each reading what the one before writes. Anything else: a PhaseRLError naming what cannot be fused."""
+    for position, transform in enumerate(transforms):
+        expected = FUSABLE[position] if position < len(FUSABLE) else None
+        if type(transform) is not expected:
+            wanted = expected.__name__ if expected else "nothing"
+            raise PhaseRLError(f"CompiledDecision: cannot fuse transform {position} ({type(transform).__name__}); "
+                               f"the fusable chain (estimated_phase) has {wanted} there")
+    if len(transforms) < 4:
+        raise PhaseRLError(f"CompiledDecision: the chain ends after {len(transforms)} transforms; it needs "
+                           "MotionSynthesis, CalibrationBuffer, PhaseEstimator and SyncObservation")
+    synthesis, buffer, estimation, sync = transforms[:4]
+    wiring = [(synthesis.out_keys[0], buffer.in_keys[0]), (buffer.out_keys[0], estimation.in_keys[0]),
+              (estimation.out_keys[0], sync.phase_key)]
+    for written, read in wiring:
+        if written != read:
+            raise PhaseRLError(f"CompiledDecision: the chain writes {written!r} where the next transform reads {read!r}")
+    if sync.agent_phase_key not in (None, synthesis.in_keys[0]):
+        raise PhaseRLError(f"CompiledDecision: the agent's own phase must be estimated or the env's "
+                           f"{synthesis.in_keys[0]!r}, got {sync.agent_phase_key!r}")
+    return synthesis, buffer, estimation, sync, transforms[4] if len(transforms) == 5 else None
+
+
 class CompiledDecision:
     """``decision(sample) -> action [B]`` for a sample of the base env (``phase``, ``omega``).
 
@@ -79,19 +107,11 @@ class CompiledDecision:
 
     def __init__(self, env: TransformedEnv, actor: QValueActor):
         transforms = list(env.transform) if isinstance(env.transform, Compose) else [env.transform]
-        kinds = [type(t) for t in transforms]
-        chain = [MotionSynthesis, CalibrationBuffer, PhaseEstimator, SyncObservation]
-        if kinds not in (chain, chain + [HoldUntilObserved]):
-            raise PhaseRLError(f"CompiledDecision: needs the estimated_phase chain, the env has {[k.__name__ for k in kinds]}")
-        self.synthesis, self.buffer, self.estimation, self.sync = transforms[:4]
-        self.hold = transforms[4] if len(transforms) == 5 else None
+        self.synthesis, self.buffer, self.estimation, self.sync, self.hold = fusable_chain(transforms)
         if not isinstance(self.estimation.step, CompiledStep):
             raise PhaseRLError("CompiledDecision: needs transforms.backend=compile (the estimator's packed state)")
-        if self.sync.phase_key != self.estimation.out_keys[0] or actor.in_keys != [self.sync.out_key]:
-            raise PhaseRLError("CompiledDecision: the actor must read the sync observation of phase_est")
-        if self.sync.agent_phase_key not in (None, self.synthesis.in_keys[0]):
-            raise PhaseRLError(f"CompiledDecision: the agent's own phase must be estimated or the env's "
-                               f"{self.synthesis.in_keys[0]!r}, got {self.sync.agent_phase_key!r}")
+        if actor.in_keys != [self.sync.out_key]:
+            raise PhaseRLError(f"CompiledDecision: the actor reads {actor.in_keys}, not the sync observation {self.sync.out_key!r}")
         self.env, self.actor = env, actor
         self.graph = DecisionGraph(self.synthesis, self.estimation.estimator, self.estimation.step.layout,
                                    actor[0].module, self.sync.controlled,
@@ -102,7 +122,8 @@ class CompiledDecision:
 
     @torch.no_grad()
     def __call__(self, sample: TensorDictBase) -> torch.Tensor:
-        if self.estimation.state is None or not self.buffer.all_full or self.buffer.rotation is not self.estimation.frame:
+        if self.estimation.state is None or not self.buffer.all_full or self.estimation.framed is None \
+                or not bool(self.estimation.framed.all()):
             decided = self.actor(self.env.transform(sample.copy()))  # still calibrating: the chain itself
             self.observation = decided.get(self.sync.out_key)
             return decided.get("action") if self.hold is None else self.hold.inv(decided).get("action")

@@ -1,48 +1,61 @@
 """The phase-estimation chain as TorchRL transforms: what the paper's block diagram draws.
 
     phase [B, M] -> MotionSynthesis -> position [B, M, 3]
-                 -> CalibrationBuffer -> position_cal [B, M, 3]
-                 -> PhaseEstimator -> phase_est [B, M]
+                 -> CalibrationBuffer -> position_cal, calibrated, calibration_rotation,
+                                         calibration_samples
+                 -> PhaseEstimator -> phase_est, phase_est_valid [B, M]
 
 Each one wraps the project's single implementation of its computation
-(``phase_rl.signal.motion``, ``phase_rl.signal.calibration``, ``phase_rl.serving``),
-keeps its per-oscillator state in the transform, and resets only the envs named by the
-``_reset`` mask.
+(``phase_rl.signal.motion``, ``phase_rl.signal.calibration``, ``phase_rl.serving``). They
+talk only through tensordict keys, so they work on any env that emits a ``phase`` key
+(or whatever ``in_key`` names), and a tensordict may be cloned between them. Their per-env
+state is the module's extra state (``get_extra_state`` / ``set_extra_state``): it travels
+with ``env.state_dict()`` and comes back with ``env.load_state_dict()``. Partial resets
+follow TorchRL's ``_reset`` mask; only the reset envs forget.
+
+    >>> from torchrl.envs import TransformedEnv, Compose
+    >>> from phase_rl.modules.lstm import TrainedEstimator
+    >>> from phase_rl.transforms import MotionSynthesis, CalibrationBuffer, PhaseEstimator
+    >>> chain = Compose(MotionSynthesis(alpha, beta, noise_m=1e-4, seed=0),
+    ...                 CalibrationBuffer(samples=3),
+    ...                 PhaseEstimator(TrainedEstimator.load()))
+    >>> env = TransformedEnv(my_phase_env, chain)   # any EnvBase with a "phase" [B, M] key
 """
 
 from __future__ import annotations
 
-from pathlib import Path
+import copy
 
 import torch
-from omegaconf import DictConfig
 from tensordict import TensorDictBase
 from torchrl.data import Binary, Composite, Unbounded
 from torchrl.envs.transforms import Transform
+from torchrl.envs.transforms.utils import _get_reset
 
-from phase_rl.errors import PhaseRLError
 from phase_rl.modules.lstm import TrainedEstimator
 from phase_rl.serving.backends import step_function
 from phase_rl.signal.calibration import Calibration
-from phase_rl.signal.motion import motion_from_phase, reference_parameters
-from phase_rl.transforms.seeding import generator_on, noise_seed
+from phase_rl.signal.motion import motion_from_phase
+from phase_rl.transforms.seeding import generator_on, restored_generator, saved_generator
 
 
-def reset_mask(tensordict: TensorDictBase | None, batch_shape: torch.Size, device) -> torch.Tensor:
-    """``[B]`` bool: the envs being reset (all of them when no ``_reset`` mask is given)."""
-    mask = None if tensordict is None else tensordict.get("_reset", None)
-    if mask is None:
+def reset_rows(tensordict: TensorDictBase | None, batch_shape: torch.Size, device) -> torch.Tensor:
+    """``[B]`` bool: the envs being reset (TorchRL's ``_reset`` mask; all of them without one)."""
+    if tensordict is None:
         return torch.ones(batch_shape, dtype=torch.bool, device=device)
-    return mask.reshape(batch_shape)
+    return _get_reset("_reset", tensordict).reshape(batch_shape).to(device)
 
 
 class _PerSampleTransform(Transform):
-    """A transform applied to every sample, on reset and on step alike."""
+    """A transform applied to every sample, on reset and on step alike, whose per-env state is
+    its extra state (:meth:`state_names` lists the attributes; a generator is saved as its state)."""
+
+    state_names: tuple[str, ...] = ()
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         # Only the reset envs see their first sample; the others keep their state (TorchRL
         # keeps their previous outputs when it merges a partial reset).
-        mask = reset_mask(tensordict, tensordict_reset.batch_size, tensordict_reset.device)
+        mask = reset_rows(tensordict, tensordict_reset.batch_size, tensordict_reset.device)
         self.reset_state(mask, tensordict_reset)
         return self.advance(tensordict_reset, mask)
 
@@ -59,6 +72,15 @@ class _PerSampleTransform(Transform):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         return self._call(tensordict)
 
+    def get_extra_state(self) -> dict:
+        return {name: (saved_generator(value) if isinstance(value, torch.Generator) else copy.deepcopy(value))
+                for name, value in ((name, getattr(self, name)) for name in self.state_names)}
+
+    def set_extra_state(self, state: dict) -> None:
+        for name, value in state.items():
+            is_generator = isinstance(value, dict) and "generator_state" in value
+            setattr(self, name, restored_generator(value) if is_generator else copy.deepcopy(value))
+
     @staticmethod
     def _add_spec(observation_spec: Composite, key: str, shape, dtype=torch.float32) -> None:
         spec = Binary if dtype is torch.bool else Unbounded
@@ -66,7 +88,10 @@ class _PerSampleTransform(Transform):
 
 
 class MotionSynthesis(_PerSampleTransform):
-    """``position [B, M, 3]`` (metres) from ``phase [B, M]`` with the paper's synthesis equation."""
+    """``position [B, M, 3]`` (metres) from ``phase [B, M]`` with the paper's synthesis equation
+    (``phase_rl.signal.motion.motion_from_phase``), its noise drawn from a generator seeded ``seed``."""
+
+    state_names = ("generator",)
 
     def __init__(self, alpha: torch.Tensor, beta: torch.Tensor, noise_m: float, seed: int = 0,
                  in_key: str = "phase", out_key: str = "position"):
@@ -75,7 +100,7 @@ class MotionSynthesis(_PerSampleTransform):
         self.register_buffer("beta", torch.as_tensor(beta, dtype=torch.float32))
         self.noise_m = float(noise_m)
         self.seed = int(seed)
-        self.generator = torch.Generator().manual_seed(seed)
+        self.generator = torch.Generator().manual_seed(self.seed)
 
     def generator_on(self, device: torch.device) -> torch.Generator:
         """The noise's generator, on ``device`` (CompiledDecision draws from it too)."""
@@ -97,18 +122,25 @@ class CalibrationBuffer(_PerSampleTransform):
     """Collects the first ``samples`` positions of each oscillator, fits centre + rotation on
     them (``Calibration.fit``, as offline) and applies it to every later sample.
 
-    ``position_cal`` is NaN while the buffer fills; ``calibrated [B, M]`` flags the rest.
+    Writes ``position_cal [B, M, 3]`` (NaN while the buffer fills), ``calibrated [B, M]``
+    (the buffer is full), ``calibration_rotation [B, M, 3, 3]`` and ``calibration_samples
+    [B, M]`` (what the calibration is worth: ``samples``, the one place the length lives;
+    PhaseEstimator reads it).
     """
 
+    state_names = ("buffer", "count", "calibration", "ready", "rotation", "all_full")
+
     def __init__(self, samples: int = 3, in_key: str = "position", out_key: str = "position_cal",
-                 flag_key: str = "calibrated", rotation_key: str = "calibration_rotation"):
+                 flag_key: str = "calibrated", rotation_key: str = "calibration_rotation",
+                 samples_key: str = "calibration_samples"):
         if samples < 2:
-            raise ValueError(f"transforms.calibration_samples must be >= 2, got {samples}")
-        super().__init__(in_keys=[in_key], out_keys=[out_key, flag_key, rotation_key])
+            raise ValueError(f"CalibrationBuffer: samples must be >= 2, got {samples}")
+        super().__init__(in_keys=[in_key], out_keys=[out_key, flag_key, rotation_key, samples_key])
         self.samples = int(samples)
         self.buffer = self.count = self.calibration = None
         self.ready = self.rotation = None  # [B, M] buffer full; [B, M, 3, 3] float32 rotations
         self.all_full = False
+        self._samples_out = None  # [B, M] int64, all ``samples`` (one tensor, written every step)
 
     def reset_state(self, mask: torch.Tensor, tensordict: TensorDictBase) -> None:
         position = tensordict.get(self.in_keys[0])
@@ -128,16 +160,19 @@ class CalibrationBuffer(_PerSampleTransform):
 
     def advance(self, tensordict: TensorDictBase, rows: torch.Tensor | None) -> TensorDictBase:
         if self.buffer is None:
-            self.reset_state(reset_mask(None, tensordict.batch_size, tensordict.device), tensordict)
+            self.reset_state(reset_rows(None, tensordict.batch_size, tensordict.device), tensordict)
         position = tensordict.get(self.in_keys[0]).double()
         if not self.all_full:  # (once every buffer is full, until a reset, a sample only needs applying)
             self._fill(position, rows)
         calibrated = self.calibration.apply(position)
         if not self.all_full:
             calibrated = torch.where(self.ready.unsqueeze(-1), calibrated, torch.full_like(calibrated, float("nan")))
+        if self._samples_out is None or self._samples_out.shape != self.count.shape or self._samples_out.device != self.count.device:
+            self._samples_out = torch.full_like(self.count, self.samples)
         tensordict.set(self.out_keys[0], calibrated.float())
         tensordict.set(self.out_keys[1], self.ready)
         tensordict.set(self.out_keys[2], self.rotation)
+        tensordict.set(self.out_keys[3], self._samples_out)
         return tensordict
 
     def _fill(self, position: torch.Tensor, rows: torch.Tensor | None) -> None:
@@ -163,47 +198,54 @@ class CalibrationBuffer(_PerSampleTransform):
         self._add_spec(observation_spec, self.out_keys[0], shape)
         self._add_spec(observation_spec, self.out_keys[1], shape[:-1], torch.bool)
         self._add_spec(observation_spec, self.out_keys[2], (*shape, 3))
+        self._add_spec(observation_spec, self.out_keys[3], shape[:-1], torch.int64)
         return observation_spec
 
 
 class PhaseEstimator(_PerSampleTransform):
     """Runs the trained estimator on every sample of every oscillator (no gradients).
 
-    Writes ``phase_est [B, M]`` and ``phase_est_valid [B, M]``. Before an oscillator's
-    first estimate (calibration buffer + one window: ``l + w`` samples) ``phase_est`` is 0
-    and ``phase_est_valid`` is False; through a gap it is extrapolated (see estimator.py).
+    Reads what a CalibrationBuffer writes (``position_cal``, ``calibrated``,
+    ``calibration_rotation``, ``calibration_samples``) and writes ``phase_est [B, M]`` and
+    ``phase_est_valid [B, M]``. Before an oscillator's first estimate (calibration buffer +
+    one window: ``l + w`` samples) ``phase_est`` is 0 and ``phase_est_valid`` is False;
+    through a gap it is extrapolated (``phase_rl.serving.step``). ``backend``: ``torch``,
+    ``compile`` or ``onnxruntime`` (``phase_rl.serving.backends.step_function``).
     """
 
-    def __init__(self, estimator: TrainedEstimator, calibration_samples: int, in_key: str = "position_cal",
-                 out_key: str = "phase_est", rotation_key: str = "calibration_rotation", backend: str = "torch"):
-        super().__init__(in_keys=[in_key, rotation_key], out_keys=[out_key, f"{out_key}_valid"])
+    state_names = ("state", "_state_of", "framed")
+
+    def __init__(self, estimator: TrainedEstimator, in_key: str = "position_cal", out_key: str = "phase_est",
+                 flag_key: str = "calibrated", rotation_key: str = "calibration_rotation",
+                 samples_key: str = "calibration_samples", backend: str = "torch"):
+        super().__init__(in_keys=[in_key, flag_key, rotation_key, samples_key], out_keys=[out_key, f"{out_key}_valid"])
         self.estimator = estimator.eval()
-        self.calibration_samples = int(calibration_samples)  # the CalibrationBuffer's l: what its calibration is worth
-        self.step = step_function(self.estimator, backend)  # estimator_step: eager, compiled or through onnxruntime
+        self.step = step_function(self.estimator, str(backend))  # estimator_step: eager, compiled or onnxruntime
         self.state = None  # the backend's state of the B x M oscillators
-        self._state_of = None  # (rows, device) of that state
-        self.frame = None  # the calibration rotations the state holds (the tensor CalibrationBuffer wrote)
+        self._state_of = None  # (oscillators, device) of that state
+        self.framed = None  # [B, M] the calibration flags when the state took its rotations (None: take them)
 
     def reset_state(self, mask: torch.Tensor, tensordict: TensorDictBase) -> None:
         calibrated = tensordict.get(self.in_keys[0])
         shape, dev = calibrated.shape[:-1], calibrated.device
+        samples = tensordict.get(self.in_keys[3]).reshape(-1)  # the buffer's l, per oscillator
         if next(self.estimator.parameters()).device != dev:
             self.estimator.to(dev)  # the network runs where the td is (cfg.device loads it there already)
-        if self.state is None or self._state_of != (shape.numel(), dev):
-            self.state = self.step.initial(shape.numel(), dev, self.calibration_samples)
-            self._state_of = (shape.numel(), dev)
+        if self.state is None or self._state_of != (shape.numel(), str(dev)):
+            self.state = self.step.initial(shape.numel(), dev, samples)
+            self._state_of = (shape.numel(), str(dev))
         rows = mask.to(dev).unsqueeze(-1).expand(shape).reshape(-1)
-        self.state = self.step.reset_where(self.state, rows, self.calibration_samples)
-        self.frame = None
+        self.state = self.step.reset_where(self.state, rows, samples)
+        self.framed = None  # the next sample takes the rotations in force
 
     def advance(self, tensordict: TensorDictBase, rows: torch.Tensor | None) -> TensorDictBase:
         calibrated = tensordict.get(self.in_keys[0])
         if self.state is None:
-            self.reset_state(reset_mask(None, tensordict.batch_size, tensordict.device), tensordict)
-        frame = tensordict.get(self.in_keys[1])
-        if frame is not self.frame:  # (CalibrationBuffer writes new rotations only when a buffer fills)
-            self.state = self.step.with_frame(self.state, frame.reshape(-1, 3, 3))
-            self.frame = frame
+            self.reset_state(reset_rows(None, tensordict.batch_size, tensordict.device), tensordict)
+        flags = tensordict.get(self.in_keys[1])
+        if self.framed is None or not torch.equal(flags, self.framed):  # a buffer filled, or a reset
+            self.state = self.step.with_frame(self.state, tensordict.get(self.in_keys[2]).reshape(-1, 3, 3))
+            self.framed = flags.clone()
         phase, _, state = self.step(self.state, calibrated.reshape(-1, 3))
         if rows is None:
             self.state = state
@@ -219,42 +261,3 @@ class PhaseEstimator(_PerSampleTransform):
         self._add_spec(observation_spec, self.out_keys[0], shape)
         self._add_spec(observation_spec, self.out_keys[1], shape, torch.bool)
         return observation_spec
-
-
-NOISE_UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
-
-
-def reference_trajectory(cfg: DictConfig) -> torch.Tensor:
-    """Positions ``[T, 3]`` of ``cfg.transforms.motion.reference``: a recording path or ``<split>:<index>``."""
-    reference = str(cfg.transforms.motion.reference)
-    split, _, index = reference.partition(":")
-    if split in ("train", "val", "test") and index.isdigit():
-        from phase_rl.data.dataset import load_dataset, split_dataset
-
-        trajectories = split_dataset(load_dataset(cfg.data), cfg.data.split)[split]
-        if int(index) >= len(trajectories):
-            raise PhaseRLError(f"transforms.motion.reference: {reference!r}, but {split} has {len(trajectories)} trajectories")
-        return torch.from_numpy(trajectories[int(index)].positions)
-    from phase_rl.data.recordings import read_recording
-
-    if not Path(reference).exists():
-        raise PhaseRLError(f"transforms.motion.reference: {reference!r} is neither <split>:<index> nor an existing file")
-    return torch.from_numpy(read_recording(reference, marker=cfg.data.marker, unit=cfg.data.unit).require_data().positions)
-
-
-def estimation_transforms(cfg: DictConfig, seed: int) -> list[Transform]:
-    """MotionSynthesis -> CalibrationBuffer -> PhaseEstimator, as ``cfg.transforms`` sets them,
-    for an env seeded ``seed`` (the motion's noise is its ``"motion"`` stream, ``noise_seed``)."""
-    motion = cfg.transforms.motion
-    if motion.noise_unit not in NOISE_UNITS:
-        raise PhaseRLError(f"transforms.motion.noise_unit: {motion.noise_unit!r}, expected one of {list(NOISE_UNITS)}")
-    alpha, beta = reference_parameters(reference_trajectory(cfg))
-    from phase_rl.envs.kuramoto import resolve_device
-
-    # loaded on cfg.device; PhaseEstimator moves it to the td's device if make_env used another
-    estimator = TrainedEstimator.load(cfg.transforms.checkpoint, resolve_device(cfg.device))
-    return [
-        MotionSynthesis(alpha, beta, motion.noise * NOISE_UNITS[motion.noise_unit], seed=noise_seed(seed, "motion")),
-        CalibrationBuffer(cfg.transforms.calibration_samples),
-        PhaseEstimator(estimator, cfg.transforms.calibration_samples, backend=cfg.transforms.backend),
-    ]

@@ -14,13 +14,13 @@ from torchrl.data import Composite
 from torchrl.envs.transforms import Transform
 
 from phase_rl.signal.circular import wrap
-from phase_rl.transforms.seeding import generator_on
+from phase_rl.transforms.seeding import generator_on, restored_generator, saved_generator
 
 
 class PhaseNoise(Transform):
     """``out_key [B, M]`` = ``in_key [B, M]`` + N(0, ``sigma``) rad (wrapped), drawn from a generator seeded ``seed``.
 
-    ``observation_transforms`` seeds it with ``noise_seed(env seed, "phase_noise")``, a stream
+    ``phase_rl.factories.build_chain`` seeds it with ``noise_seed(env seed, "phase_noise")``, a stream
     independent of the env's own draws. Memoryless: a reset draws a new noise sample for the
     reset envs' first observation and keeps nothing else.
     """
@@ -37,6 +37,12 @@ class PhaseNoise(Transform):
         self.generator = generator_on(self.generator, self.seed, phase.device)
         noise = torch.randn(phase.shape, generator=self.generator, device=phase.device, dtype=phase.dtype)
         return wrap(phase + self.sigma * noise)  # in (-π, π], as the env's
+
+    def get_extra_state(self) -> dict:
+        return {"generator": saved_generator(self.generator)}
+
+    def set_extra_state(self, state: dict) -> None:
+        self.generator = restored_generator(state["generator"])
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         return self._call(tensordict_reset)

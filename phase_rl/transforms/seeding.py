@@ -37,3 +37,15 @@ def generator_on(generator: torch.Generator, seed: int, device: torch.device) ->
     if generator.device != torch.device(device):
         return torch.Generator(device=device).manual_seed(seed)
     return generator
+
+
+def saved_generator(generator: torch.Generator) -> dict:
+    """A generator as plain state (for a transform's ``get_extra_state``)."""
+    return {"generator_state": generator.get_state(), "device": str(generator.device)}
+
+
+def restored_generator(saved: dict) -> torch.Generator:
+    """The generator of :func:`saved_generator`, where it was, in the state it was in."""
+    generator = torch.Generator(device=saved["device"])
+    generator.set_state(saved["generator_state"].cpu())
+    return generator

@@ -91,7 +91,7 @@ def _closed_loop_env(batch: int, backend: str = "torch"):
 
     import phase_rl.config  # noqa: F401
     from phase_rl.config import CONF_DIR
-    from phase_rl.envs import make_env
+    from phase_rl.factories import make_env
 
     GlobalHydra.instance().clear()
     with initialize_config_dir(CONF_DIR, version_base="1.3"):

@@ -1,4 +1,5 @@
 # The agent sees the true phases of the simulation.
 name: true_phase
-phase_key: phase
-estimated: false
+chain:
+  - _target_: phase_rl.factories.sync_observation
+    phase_key: phase
