@@ -80,7 +80,7 @@ def test_a_state_dict_round_trip_mid_rollout_reproduces_the_rollout_bit_for_bit(
 
 
 def test_importing_the_transforms_loads_no_env_data_or_cli_module():
-    code = ("import sys, phase_rl.transforms; "
+    code = ("import sys; from phase_rl.transforms import CalibrationBuffer, MotionSynthesis, PhaseEstimator; "
             "print(' '.join(m for m in sys.modules if m.startswith('phase_rl')))")
     loaded = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
     assert "phase_rl.transforms.estimation" in loaded
