@@ -6,7 +6,6 @@ defaults:
   - model: lstm
   - env: group1
   - transforms: true_phase
-  - trainer: default
   - _self_
 
 hydra:
