@@ -383,6 +383,12 @@ class TestCircular:
 ADAPTIVE_SCALES = [s for s in getattr(features_module, "SCALES", ("none", "running")) if s != "none"]
 
 
+def plain_features(**options) -> FeatureConfig:
+    """A FeatureConfig with the first-cycle options (half_cycle_centre, harmonic_centre) off
+    unless ``options`` turn them on: the schema's defaults, the shipped estimator's, have them on."""
+    return FeatureConfig(**{"half_cycle_centre": False, "harmonic_centre": False, **options})
+
+
 def calibrated_sine(n: int = 4000, amplitude: float = 0.1, seed: int = 0) -> torch.Tensor:
     rng = np.random.default_rng(seed)
     t = np.arange(n) / RATE
@@ -431,7 +437,7 @@ class TestFeatures:
             assert torch.equal(scaled_valid, valid) and torch.isfinite(scaled[110]).all()
 
     def test_short_buffer_counts_as_its_samples_and_the_centre_converges_in_two_cycles(self):
-        config = FeatureConfig(handover_s=20.0)
+        config = plain_features(handover_s=20.0)
         # a 3-sample buffer at the turning point: its centre is one amplitude off the true one
         offset = calibrated_sine(2000) - calibrated_sine(2000)[:3].mean(0)
         period = int(RATE / 0.6)
@@ -447,7 +453,7 @@ class TestFeatures:
         # mean: right, where the running mean of everything seen is still off
         assert centre_error(3, 2 * period) < 0.03
         assert centre_error(3, 3 * period) < 0.03
-        assert centre_error(3, 2 * period, FeatureConfig(handover_s=None)) > 0.05
+        assert centre_error(3, 2 * period, plain_features(handover_s=None)) > 0.05
         cold = centre_error(None, 2 * period)  # a buffer worth "infinitely many" samples: slow relaxation
         assert cold > 0.5
         # a long buffer (or a whole trajectory) keeps the plain exponential weights from the start
@@ -465,7 +471,7 @@ class TestFeatures:
 
     def test_whole_cycle_mean_is_the_centre_of_an_asymmetric_stroke(self):
         """A stroke whose midrange is not its mean (a person's): the centre is its mean."""
-        config = FeatureConfig(handover_s=20.0)
+        config = plain_features(handover_s=20.0)
         t = torch.arange(1000, dtype=torch.float64) / RATE
         theta = 2 * math.pi * 0.7 * t
         x = 0.1 * (torch.cos(theta) + 0.3 * torch.cos(2 * theta))  # mean 0, midrange 0.03 m
@@ -479,7 +485,7 @@ class TestFeatures:
         assert float((running_centre(state, RATE, config) - true_centre).norm()) < 0.002
 
     def test_whole_cycle_mean_bridges_a_short_gap_and_forgets_a_long_one(self):
-        config = FeatureConfig(handover_s=20.0)
+        config = plain_features(handover_s=20.0)
         clean = calibrated_sine(800) - calibrated_sine(800)[:3].mean(0)
         short, long = clean.clone(), clean.clone()
         short[400:412] = float("nan")  # 0.12 s: the samples are counted along the line across it
@@ -516,7 +522,7 @@ class TestFeatures:
         """Moving outward from mid-stroke, both turning points come within a cycle; from the
         second on, the centre and the amplitude are those of the half cycle between them, where
         the running mean and RMS still average a partial cycle."""
-        config, plain = FeatureConfig(handover_s=20.0, half_cycle_centre=True), FeatureConfig(handover_s=20.0)
+        config, plain = plain_features(handover_s=20.0, half_cycle_centre=True), plain_features(handover_s=20.0)
         stroke = self._ellipse(210, start_phase=-2.0)  # 0.5 Hz: top at 0.64 s, bottom at 1.64 s, turned by 2 s
         offset = stroke - stroke[:3].mean(0)
         true_centre = torch.tensor([0.05, -0.02, 0.01], dtype=torch.float64) - stroke[:3].mean(0)
@@ -534,12 +540,12 @@ class TestFeatures:
 
     def test_half_cycle_centre_does_not_take_the_first_sample_for_a_turn(self):
         """A stream that starts at the top and moves down has seen one turn at the bottom, not two."""
-        config = FeatureConfig(handover_s=20.0, half_cycle_centre=True)
+        config = plain_features(handover_s=20.0, half_cycle_centre=True)
         stroke = self._ellipse(150, start_phase=0.0)  # bottom at 1 s
         state = self._after_short_buffer(stroke - stroke[:3].mean(0), config)
         assert state.turns.tolist() == [1.0, 0.0, 1.0]
         with pytest.raises(PhaseRLError, match="model.features.half_cycle_centre"):
-            FeatureConfig(half_cycle_centre=True)  # handover_s: None
+            plain_features(handover_s=None, half_cycle_centre=True)
 
     @pytest.mark.parametrize("start_phase", [0.0, 1.0, 2.0, 3.0, 4.0, 5.0])
     def test_half_cycle_centre_hands_over_when_the_whole_cycle_comes(self, start_phase):
@@ -552,7 +558,7 @@ class TestFeatures:
         stroke = torch.stack([x, 0.02 * torch.sin(theta), torch.zeros_like(x)], -1) + 0.05
         offset = stroke - stroke[:3].mean(0)
         timed = []
-        for config in (FeatureConfig(handover_s=20.0), FeatureConfig(handover_s=20.0, half_cycle_centre=True)):
+        for config in (plain_features(handover_s=20.0), plain_features(handover_s=20.0, half_cycle_centre=True)):
             state, first = FeatureState.initial((), config, torch.float64, calibration_samples=3), None
             for step in range(len(offset)):
                 _, _, state = feature_step(state, offset[step], RATE, config)
@@ -568,7 +574,7 @@ class TestFeatures:
     def test_half_cycle_centre_is_the_mean_of_a_stroke_that_dwells_at_one_end(self, start_phase):
         """A stroke with a flat end and a sharp other end (midrange 0.02 m off its mean): the half
         cycle between its turning points has its mean, the midpoint of the extremes has not."""
-        config = FeatureConfig(handover_s=20.0, half_cycle_centre=True)
+        config = plain_features(handover_s=20.0, half_cycle_centre=True)
         theta = start_phase + 2 * math.pi * 0.5 * torch.arange(230, dtype=torch.float64) / RATE
         x = 0.1 * (torch.cos(theta) + 0.2 * torch.cos(2 * theta))  # turning points at 0 and pi only
         stroke = torch.stack([x, 0.02 * torch.sin(theta), torch.zeros_like(x)], -1) + 0.05
@@ -577,7 +583,7 @@ class TestFeatures:
         state = self._after_short_buffer(offset, config)
         assert state.turns.tolist() == [1.0, 1.0, 1.0] and state.cycle[3] == 0
         midpoint = (state.extremes[:3] + state.extremes[4:7]) / 2
-        plain = FeatureConfig(handover_s=20.0)
+        plain = plain_features(handover_s=20.0)
         running = self._after_short_buffer(offset, plain)
         half_error = float((running_centre(state, RATE, config) - true_centre).norm())
         assert float((midpoint - true_centre).norm()) > 2 * half_error  # (the early running axis still tilts)
@@ -589,9 +595,9 @@ class TestFeatures:
         offset = stroke - stroke.mean(0)
         frame = torch.eye(3, dtype=torch.float64)
         for samples in (None, 100, 2000):
-            on, _ = features_offline(offset, RATE, FeatureConfig(handover_s=20.0, half_cycle_centre=True), frame,
+            on, _ = features_offline(offset, RATE, plain_features(handover_s=20.0, half_cycle_centre=True), frame,
                                      calibration_samples=samples)
-            off, _ = features_offline(offset, RATE, FeatureConfig(handover_s=20.0), frame, calibration_samples=samples)
+            off, _ = features_offline(offset, RATE, plain_features(handover_s=20.0), frame, calibration_samples=samples)
             torch.testing.assert_close(on, off, rtol=0, atol=0, equal_nan=True)
 
     HARMONIC = FeatureConfig(handover_s=20.0, half_cycle_centre=True, harmonic_centre=True)
@@ -615,7 +621,7 @@ class TestFeatures:
         first whole cycle), the centre along the running axis is that of the oscillation fitted
         to what has been seen, where the running mean is the mean of part of a stroke; the
         statistics, the velocity and, from the second turn, every feature are as without it."""
-        plain = FeatureConfig(handover_s=20.0, half_cycle_centre=True)
+        plain = plain_features(handover_s=20.0, half_cycle_centre=True)
         stroke = self._ellipse(380, start_phase=start_phase)
         offset = stroke - stroke[:3].mean(0)
         true_centre = torch.tensor([0.05, -0.02, 0.01], dtype=torch.float64) - stroke[:3].mean(0)
@@ -643,7 +649,7 @@ class TestFeatures:
     def test_harmonic_centre_with_marker_noise_beats_the_running_mean(self):
         """With 1 mm of marker noise the fit is within 15 mm from 0.6 s on (the integrals
         average the noise out), and on average within half the running mean's error."""
-        plain = FeatureConfig(handover_s=20.0, half_cycle_centre=True)
+        plain = plain_features(handover_s=20.0, half_cycle_centre=True)
         for start_phase, seed in ((-2.0, 0), (1.0, 1), (3.0, 2)):
             stroke = self._ellipse(160, start_phase=start_phase)
             noise = 0.001 * torch.randn(stroke.shape, generator=torch.Generator().manual_seed(seed), dtype=stroke.dtype)
@@ -663,7 +669,7 @@ class TestFeatures:
         """A stroke with a strong second harmonic (a flat end) leaves more of itself unexplained
         than ``HARMONIC_RESIDUAL`` once the fit has seen its turning point: the running centre
         is kept there, while a harmonic stroke's fit is kept throughout."""
-        plain = FeatureConfig(handover_s=20.0, half_cycle_centre=True)
+        plain = plain_features(handover_s=20.0, half_cycle_centre=True)
         kept = []
         for second_harmonic in (0.0, 0.3):
             theta = 1.0 + 2 * math.pi * 0.5 * torch.arange(200, dtype=torch.float64) / RATE
@@ -679,7 +685,7 @@ class TestFeatures:
         """A fitted frequency under the band (what a dwell at a turning point fits) is no fit; a
         gap ends the fit; after a buffer of 0.3 s or more, or a whole-trajectory calibration,
         no feature changes."""
-        plain = FeatureConfig(handover_s=20.0, half_cycle_centre=True)
+        plain = plain_features(handover_s=20.0, half_cycle_centre=True)
         for hz, acts in ((0.2, False), (0.4, True)):
             slow = self._ellipse(80, start_phase=-2.0, hz=hz)
             _, weights, centres, plain_states = self._harmonic_run(slow - slow[:3].mean(0), self.HARMONIC)
@@ -699,7 +705,7 @@ class TestFeatures:
         _, weights, _, _ = self._harmonic_run(offset, self.HARMONIC, calibration_samples=20)
         assert float(weights.max()) == pytest.approx(0.5)  # fading out between 10 and 30 samples
         with pytest.raises(PhaseRLError, match="model.features.harmonic_centre"):
-            FeatureConfig(handover_s=20.0, harmonic_centre=True)  # half_cycle_centre: False
+            plain_features(handover_s=20.0, harmonic_centre=True)  # half_cycle_centre: False
 
     def test_skipping_the_harmonic_fit_where_it_cannot_act_changes_no_feature(self, monkeypatch):
         """The eager step skips the fit once no entry can use it (past the second turn, or a
@@ -715,14 +721,14 @@ class TestFeatures:
             torch.testing.assert_close(skipped, computed, rtol=0, atol=0, equal_nan=True)
 
     def test_skipping_the_whole_cycle_after_the_hand_over_changes_no_feature(self, monkeypatch):
-        config = FeatureConfig(handover_s=4.0)  # evidence passes 400 samples two thirds through
+        config = plain_features(handover_s=4.0)  # evidence passes 400 samples two thirds through
         offset = calibrated_sine(600) - calibrated_sine(600)[:3].mean(0)
         frame = torch.eye(3, dtype=torch.float64)
         skipped, _ = features_offline(offset, RATE, config, frame, calibration_samples=3)
         monkeypatch.setattr(features_module, "_in_handover", lambda state, rate, config: True)
         computed, _ = features_offline(offset, RATE, config, frame, calibration_samples=3)
         torch.testing.assert_close(skipped, computed, rtol=0, atol=0, equal_nan=True)
-        short, _ = features_offline(offset, RATE, FeatureConfig(handover_s=None), frame, calibration_samples=3)
+        short, _ = features_offline(offset, RATE, plain_features(handover_s=None), frame, calibration_samples=3)
         assert not torch.allclose(short[250:390], computed[250:390])  # the hand-over did act before
 
     @pytest.mark.parametrize("scale", ADAPTIVE_SCALES)

@@ -101,6 +101,25 @@ def test_a_checkpoint_saved_with_the_removed_whole_cycle_centre_loads_where_it_w
     assert "\n" not in message and message.startswith(f"{tmp_path / 'on.pt'}: ") and "whole_cycle_centre" in message
 
 
+def test_model_options_train_the_shipped_and_the_papers_features():
+    """The schema's feature defaults, and so model=lstm's, are the shipped estimator's;
+    model=paper turns off every option the paper does not have."""
+    from dataclasses import asdict
+
+    from omegaconf import OmegaConf
+
+    from phase_rl.modules.lstm import SHIPPED_CHECKPOINT
+    from phase_rl.signal.features import FeatureConfig
+    from tests.test_cli import compose_config
+
+    saved = dict(torch.load(SHIPPED_CHECKPOINT, weights_only=False)["config"]["features"])
+    assert saved.pop("whole_cycle_centre") is False  # (removed since; saved off)
+    assert asdict(FeatureConfig()) == saved
+    assert OmegaConf.to_container(compose_config().model.features) == saved
+    paper = OmegaConf.to_container(compose_config("model=paper").model.features)
+    assert paper == {**saved, "scale": "none", "handover_s": None, "half_cycle_centre": False, "harmonic_centre": False}
+
+
 def constant_fit(angles: torch.Tensor, kind: str) -> torch.Tensor:
     """The constant (sin, cos) output that minimises ``phase_loss`` over labels at ``angles``."""
     target = torch.stack([torch.sin(angles), torch.cos(angles)], -1)

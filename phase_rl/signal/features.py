@@ -29,11 +29,11 @@ Two scalings (``FeatureConfig.scale``):
   exponential average's from the start.
 
   The running mean still averages partial cycles for a while after a short buffer. With
-  ``handover_s`` set (None in this dataclass; 20 s in ``conf/model/lstm.yaml`` and the
-  shipped estimator) the centre the features are taken around
-  (:func:`running_centre`) is, once a whole cycle has been seen, the mean over the last
-  whole cycle, which is the centre of any periodic stroke, symmetric or not; it hands over
-  to the running mean linearly as the evidence grows to ``handover_s`` seconds.
+  ``handover_s`` set (20 s, the shipped estimator's and this dataclass's default) the
+  centre the features are taken around (:func:`running_centre`) is, once a whole cycle has
+  been seen, the mean over the last whole cycle, which is the centre of any periodic
+  stroke, symmetric or not; it hands over to the running mean linearly as the evidence
+  grows to ``handover_s`` seconds.
 
   With ``half_cycle_centre`` (and ``handover_s``), after a buffer shorter than
   ``HALF_CYCLE_BUFFER_S``, the centre and the position amplitude are, from the second
@@ -67,7 +67,9 @@ MIN_EVIDENCE = 10.0  # the priors of amplitude and frequency count for at least 
 
 @dataclass
 class FeatureConfig:
-    """How positions become features (saved with every checkpoint)."""
+    """How positions become features (saved with every checkpoint). Defaults: the shipped
+    estimator's (phase_rl/checkpoints/estimator.pt, ``model=lstm``); the paper's are in
+    ``conf/model/paper.yaml``."""
 
     scale: str = "adaptive"
     time_constant_s: float = 3.0
@@ -77,15 +79,15 @@ class FeatureConfig:
     # after a buffer shorter than this, the centre starts from the mean over the last whole cycle;
     # None: the running mean from the start, as a checkpoint saved before it existed was trained
     # (docs/decisions.md)
-    handover_s: float | None = None
+    handover_s: float | None = 20.0
     # after a buffer shorter than HALF_CYCLE_BUFFER_S, before the first whole cycle, once both turning
     # points have been seen: the mean and RMS amplitude of the half cycle between them instead of
     # the running ones (docs/decisions.md)
-    half_cycle_centre: bool = False
+    half_cycle_centre: bool = True
     # after a buffer of at most MIN_EVIDENCE samples, until the second turning point: the features'
     # position around the centre of a harmonic oscillation fitted to the samples since the start
     # (docs/decisions.md)
-    harmonic_centre: bool = False
+    harmonic_centre: bool = True
 
     def __post_init__(self) -> None:
         if self.scale not in SCALES:

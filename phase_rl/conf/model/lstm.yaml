@@ -1,15 +1,13 @@
 # phase_rl's default estimator: the paper's LSTM (128 units, dropout 0.2) run in streaming
 # mode (state carried sample to sample) on adaptively calibrated, phase-portrait-scaled
-# features (see docs/decisions.md).
+# features (see docs/decisions.md). The features are the schema's defaults
+# (phase_rl/signal/features.py, FeatureConfig), those of the shipped estimator: scale
+# adaptive, time constant 3 s, running axis; the whole-cycle centre after a buffer shorter
+# than 20 s (handover_s); the first cycle's half-cycle centre after a buffer under 1 s
+# (half_cycle_centre); until the second turning point the centre and amplitude of a harmonic
+# fit, after a buffer of <= 10 samples (harmonic_centre).
 window: 10
 hidden_size: 128
 num_layers: 1
 dropout: 0.2
 streaming: true
-features:
-  scale: adaptive
-  time_constant_s: 3.0
-  running_axis: true
-  handover_s: 20.0  # the whole-cycle centre after a buffer shorter than 20 s (docs/decisions.md)
-  half_cycle_centre: true  # the first cycle: the half cycle between the turning points, after a buffer under 1 s
-  harmonic_centre: true  # until the second turning point: centre and amplitude of a harmonic fit, after a buffer of <= 10 samples
