@@ -40,6 +40,7 @@ non-sinusoidal movement, which none of these models (noise-free data: 0.083 / 0.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
@@ -432,70 +433,128 @@ def adaptive_oscillator(
     starts = np.atleast_1d(np.asarray(initial_frequency_hz, dtype=np.float64))
     bank = len(starts)
     # Rows of the bank: trajectory i, start frequency j -> row i * bank + j.
-    values_b = np.repeat(values, bank, axis=0)
-    seen_b = np.repeat(seen, bank, axis=0)
+    inputs = _NormalisedInput(np.repeat(values, bank, axis=0), np.repeat(seen, bank, axis=0), rate,
+                              amplitude_window_s, cycles)
+    oscillators = _Oscillators.start(n, starts, harmonics)
+    gains = _OscillatorGains(coupling, frequency_gain, relative_gains, learning_rate, frequency_range,
+                             1.0 - math.exp(-1.0 / (selection_time_s * rate)), 1.0 / rate)
     m = n * bank
-    dt = 1.0 / rate
-    longest = _samples(amplitude_window_s, rate)
-    if cycles is None:
-        middle, amp = _running_stats(values_b, seen_b, longest, "rms")
-        u_all = (values_b - middle) / np.where(amp > 1e-9, amp, np.nan)
-    else:  # normalised inside the loop, over the last `cycles` periods of the current omega
-        v = np.where(seen_b, values_b, 0.0)
-        sums = [np.concatenate([np.zeros((m, 1)), np.cumsum(a, axis=-1)], axis=-1) for a in (seen_b * 1.0, v, v * v)]
-    rows = np.arange(m)
-
-    phi = np.zeros(m)
-    omega = np.tile(TWO_PI * starts, n)
-    a0 = np.zeros(m)
-    a1 = np.ones(m)
-    orders = np.arange(2, harmonics + 1)
-    a_h = np.zeros((m, len(orders)))
-    b_h = np.zeros((m, len(orders)))
-    w_low, w_high = TWO_PI * frequency_range[0], TWO_PI * frequency_range[1]
-    smoothing = 1.0 - math.exp(-1.0 / (selection_time_s * rate))
-    square_error = np.zeros(m)
     theta = np.empty((m, t_len))
     omegas = np.empty((m, t_len))
     scores = np.empty((m, t_len))
     for t in range(t_len):
-        if cycles is None:
-            u = u_all[:, t]
-        else:
-            window = np.clip(np.round(cycles * TWO_PI * rate / omega), 2, longest).astype(np.int64)
-            start = np.maximum(t + 1 - window, 0)
-            count, total, square = (a[:, t + 1] - a[rows, start] for a in sums)
-            mean = total / np.maximum(count, 1.0)
-            amp = np.sqrt(2.0 * np.maximum(square / np.maximum(count, 1.0) - mean * mean, 0.0))
-            # Until two distinct samples are seen the amplitude is 0: no measurement yet.
-            u = (values_b[:, t] - mean) / np.where(amp > 1e-9, amp, np.nan)
-        on = np.isfinite(u)
-        c, s = np.cos(phi), np.sin(phi)
-        model = a0 + a1 * c
-        if len(orders):
-            ci, si = np.cos(orders * phi[:, None]), np.sin(orders * phi[:, None])
-            model = model + (a_h * ci + b_h * si).sum(-1)
-        e = np.where(on, np.nan_to_num(u) - model, 0.0)
-        k_phase = coupling * omega if relative_gains else coupling
-        k_omega = (frequency_gain if frequency_gain is not None else coupling) * (omega * omega if relative_gains else 1.0)
-        square_error = np.where(on, square_error + smoothing * (e * e - square_error), square_error)
-        phi = phi + dt * (omega - k_phase * e * s)
-        omega = np.clip(omega - dt * k_omega * e * s, w_low, w_high)
-        a0 = a0 + dt * learning_rate * e
-        a1 = a1 + dt * learning_rate * e * c
-        if len(orders):
-            a_h = a_h + dt * learning_rate * e[:, None] * ci
-            b_h = b_h + dt * learning_rate * e[:, None] * si
-        phi = np.remainder(phi + math.pi, TWO_PI) - math.pi
-        theta[:, t] = phi
-        omegas[:, t] = omega
-        scores[:, t] = square_error
-    best = scores.reshape(n, bank, t_len).argmin(1)[:, None, :]
-    theta = np.take_along_axis(theta.reshape(n, bank, t_len), best, 1)[:, 0]
-    omegas = np.take_along_axis(omegas.reshape(n, bank, t_len), best, 1)[:, 0]
+        _oscillator_step(oscillators, inputs.at(t, oscillators.omega), gains)
+        theta[:, t] = oscillators.phi
+        omegas[:, t] = oscillators.omega
+        scores[:, t] = oscillators.square_error
+    theta, omegas = _best_of_bank(theta, omegas, scores, n, bank)
     # The free run through a gap is the extrapolation; _finish reproduces it (phi advances by
     # omega dt with e = 0, and the selection is frozen) and applies the warm-up.
     return restore(_finish(theta, omegas, seen, rate, warmup_s))
+
+
+class _NormalisedInput:
+    """The oscillators' input ``u = (x - c) / A_x`` of the bank's rows ``values [M, T]``, one
+    sample at a time: centre and amplitude (mean and sqrt(2) * std) over the last ``cycles``
+    periods of each row's current omega, at most ``amplitude_window_s``, or (``cycles=None``)
+    over ``amplitude_window_s``. NaN where the amplitude is not measured yet (or unseen)."""
+
+    def __init__(self, values: np.ndarray, seen: np.ndarray, rate: float, amplitude_window_s: float,
+                 cycles: float | None):
+        self.values, self.rate, self.cycles = values, rate, cycles
+        self.longest = _samples(amplitude_window_s, rate)
+        m = len(values)
+        self.rows = np.arange(m)
+        if cycles is None:
+            middle, amp = _running_stats(values, seen, self.longest, "rms")
+            self.u_all = (values - middle) / np.where(amp > 1e-9, amp, np.nan)
+        else:  # normalised sample by sample, over the last `cycles` periods of the current omega
+            v = np.where(seen, values, 0.0)
+            self.sums = [np.concatenate([np.zeros((m, 1)), np.cumsum(a, axis=-1)], axis=-1) for a in (seen * 1.0, v, v * v)]
+
+    def at(self, t: int, omega: np.ndarray) -> np.ndarray:
+        """``u [M]`` at sample ``t``, the oscillators at angular frequencies ``omega [M]``."""
+        if self.cycles is None:
+            return self.u_all[:, t]
+        window = np.clip(np.round(self.cycles * TWO_PI * self.rate / omega), 2, self.longest).astype(np.int64)
+        start = np.maximum(t + 1 - window, 0)
+        count, total, square = (a[:, t + 1] - a[self.rows, start] for a in self.sums)
+        mean = total / np.maximum(count, 1.0)
+        amp = np.sqrt(2.0 * np.maximum(square / np.maximum(count, 1.0) - mean * mean, 0.0))
+        # Until two distinct samples are seen the amplitude is 0: no measurement yet.
+        return (self.values[:, t] - mean) / np.where(amp > 1e-9, amp, np.nan)
+
+
+@dataclass
+class _OscillatorGains:
+    """The constants of :func:`adaptive_oscillator`'s update (see its docstring)."""
+
+    coupling: float
+    frequency_gain: float | None
+    relative_gains: bool
+    learning_rate: float
+    frequency_range: tuple[float, float]  # Hz
+    smoothing: float  # per-sample weight of the running mean of e^2 (selection)
+    dt: float
+
+
+@dataclass
+class _Oscillators:
+    """The bank's state, one row per (trajectory, start frequency): phase, angular frequency,
+    waveform coefficients (a0, a1; a_i, b_i of the harmonics 2..H) and the running mean of e^2."""
+
+    phi: np.ndarray
+    omega: np.ndarray
+    a0: np.ndarray
+    a1: np.ndarray
+    orders: np.ndarray  # the harmonics 2..H
+    a_h: np.ndarray
+    b_h: np.ndarray
+    square_error: np.ndarray
+
+    @classmethod
+    def start(cls, n: int, starts: np.ndarray, harmonics: int) -> "_Oscillators":
+        """``n`` trajectories' oscillators at phase 0 and each of ``starts`` (Hz); a0 = 0, a1 = 1."""
+        m = n * len(starts)
+        orders = np.arange(2, harmonics + 1)
+        return cls(phi=np.zeros(m), omega=np.tile(TWO_PI * starts, n), a0=np.zeros(m), a1=np.ones(m), orders=orders,
+                   a_h=np.zeros((m, len(orders))), b_h=np.zeros((m, len(orders))), square_error=np.zeros(m))
+
+
+def _oscillator_step(osc: _Oscillators, u: np.ndarray, gains: _OscillatorGains) -> None:
+    """One explicit Euler step of every oscillator on its input ``u [M]`` (NaN: none, e = 0), in place."""
+    on = np.isfinite(u)
+    c, s = np.cos(osc.phi), np.sin(osc.phi)
+    model = osc.a0 + osc.a1 * c
+    if len(osc.orders):
+        ci, si = np.cos(osc.orders * osc.phi[:, None]), np.sin(osc.orders * osc.phi[:, None])
+        model = model + (osc.a_h * ci + osc.b_h * si).sum(-1)
+    e = np.where(on, np.nan_to_num(u) - model, 0.0)
+    omega, dt, eta = osc.omega, gains.dt, gains.learning_rate
+    k_phase = gains.coupling * omega if gains.relative_gains else gains.coupling
+    k_omega = ((gains.frequency_gain if gains.frequency_gain is not None else gains.coupling)
+               * (omega * omega if gains.relative_gains else 1.0))
+    osc.square_error = np.where(on, osc.square_error + gains.smoothing * (e * e - osc.square_error), osc.square_error)
+    phi = osc.phi + dt * (omega - k_phase * e * s)
+    w_low, w_high = TWO_PI * gains.frequency_range[0], TWO_PI * gains.frequency_range[1]
+    osc.omega = np.clip(omega - dt * k_omega * e * s, w_low, w_high)
+    osc.a0 = osc.a0 + dt * eta * e
+    osc.a1 = osc.a1 + dt * eta * e * c
+    if len(osc.orders):
+        osc.a_h = osc.a_h + dt * eta * e[:, None] * ci
+        osc.b_h = osc.b_h + dt * eta * e[:, None] * si
+    osc.phi = np.remainder(phi + math.pi, TWO_PI) - math.pi
+
+
+def _best_of_bank(theta: np.ndarray, omegas: np.ndarray, scores: np.ndarray, n: int,
+                  bank: int) -> tuple[np.ndarray, np.ndarray]:
+    """Phases and frequencies ``[n, T]`` of the bank's oscillator with the smallest running mean
+    of e^2 at each sample (rows ``[n * bank, T]``, trajectory-major)."""
+    t_len = theta.shape[-1]
+    best = scores.reshape(n, bank, t_len).argmin(1)[:, None, :]
+    theta = np.take_along_axis(theta.reshape(n, bank, t_len), best, 1)[:, 0]
+    omegas = np.take_along_axis(omegas.reshape(n, bank, t_len), best, 1)[:, 0]
+    return theta, omegas
 
 
 # ---------------------------------------------------------------------------------------
