@@ -535,6 +535,119 @@ def _positions(cfg: SyntheticConfig, part: _Participant, draw: _TrialDraw, phase
     return positions, rotation[:, 0], share, drift, gaps
 
 
+def _sessions(cfg: SyntheticConfig, burn: int) -> list[tuple[int, str, int, _Session]]:
+    """(group, condition, trial, session) of every session, in the order of ``generate``: its
+    duration, coupling and shared tempo drift, drawn from the session's own seed."""
+    rate = float(cfg.rate)
+    sessions: list[tuple[int, str, int, _Session]] = []
+    for g in range(cfg.groups):
+        for name in cfg.conditions:
+            coupled = _is_coupled(name)
+            for t in range(cfg.trials):
+                rng = _rng(cfg.seed, _SESSION, g, _condition_key(name), t)
+                samples = int(round(rng.uniform(*cfg.duration_s) * rate))
+                tempo_drift = _unit_noise(rng, burn + samples, rate, knot_s=8.0)
+                tempo_factor = math.exp(rng.normal(0.0, 0.05))
+                sessions.append((g, name, t, _Session(samples, coupled, tempo_drift, tempo_factor)))
+    return sessions
+
+
+def _natural_frequencies(cfg: SyntheticConfig, irregularity: np.ndarray, session: _Session,
+                         row_draws: list[_TrialDraw]) -> tuple[np.ndarray, float]:
+    """The drifting natural angular frequencies (rad/s) of a session's participants, ``[P, L]``,
+    and its coupling K: in a coupled session each participant's tempo and drift are pulled
+    towards the group's (``tempo_consensus``); ``irregularity [P]`` scales each one's drift."""
+    freq = np.array([d.frequency for d in row_draws])
+    drift = np.stack([d.drift for d in row_draws])
+    coupling = 0.0
+    if session.coupled:
+        w = cfg.tempo_consensus
+        tempo = math.exp(np.log(freq).mean()) * session.tempo_factor
+        tempo = float(np.clip(tempo, cfg.frequency_hz[0] * (1 + cfg.frequency_drift), cfg.frequency_hz[1] / (1 + cfg.frequency_drift)))
+        freq = tempo**w * freq ** (1.0 - w)
+        drift = w * session.tempo_drift[None, :] + (1.0 - w) * drift
+        coupling = cfg.coupling
+    drift = drift * irregularity[:, None]
+    return _TWO_PI * freq[:, None] * (1.0 + cfg.frequency_drift * drift), coupling
+
+
+@dataclass
+class _LatentInputs:
+    """What the latent phases of all sessions are integrated from (rows: sessions, columns:
+    participants; see :func:`_integrate`), and each trajectory's draws."""
+
+    omega: np.ndarray  # [B, P, L] rad/s, held at its last value past a session's end
+    period: np.ndarray  # [B, P, C] period factor of each latent cycle
+    phase0: np.ndarray  # [B, P]
+    coupling: np.ndarray  # [B]
+    draws: list[list[_TrialDraw]]
+
+
+def _latent_inputs(cfg: SyntheticConfig, parts: dict, sessions: list, burn: int) -> _LatentInputs:
+    """Draw every trajectory (:func:`_trial_draw`) and lay out the integration's inputs."""
+    n_p = cfg.participants
+    length = burn + max(s.samples for *_, s in sessions)
+    cycles = _max_cycles(cfg, length)
+    b = len(sessions)
+    omega = np.empty((b, n_p, length))
+    period = np.ones((b, n_p, cycles))
+    phase0 = np.empty((b, n_p))
+    coupling = np.zeros(b)
+    draws: list[list[_TrialDraw]] = []
+    for row, (g, name, t, session) in enumerate(sessions):
+        total = burn + session.samples
+        row_draws = [_trial_draw(cfg, parts[g, p], (g, p, _condition_key(name), t), total) for p in range(n_p)]
+        draws.append(row_draws)
+        irregularity = np.array([parts[g, p].irregularity for p in range(n_p)])
+        rad, coupling[row] = _natural_frequencies(cfg, irregularity, session, row_draws)
+        omega[row, :, :total] = rad
+        omega[row, :, total:] = rad[:, -1:]
+        own = _max_cycles(cfg, total)
+        period[row, :, :own] = np.stack([d.period_factors for d in row_draws])
+        phase0[row] = [d.phase0 for d in row_draws]
+    return _LatentInputs(omega, period, phase0, coupling, draws)
+
+
+def _trajectory(cfg: SyntheticConfig, part: _Participant, draw: _TrialDraw, session: _Session, phase: np.ndarray,
+                base_omega: np.ndarray, coupling: float, key: tuple[int, int, str, int]) -> Trajectory:
+    """The recorded trajectory of latent ``phase [T]`` (``base_omega [T]``: its natural angular
+    frequency), with the ground truth it was drawn with in ``extra``; ``key``: (group,
+    participant, condition, trial), 0-based but the condition's name."""
+    g, p, name, t = key
+    rate = float(cfg.rate)
+    positions, axis, share, drift_m, gaps = _positions(cfg, part, draw, phase)
+    seconds = (session.samples - 1) / rate
+    extra = {
+        "latent_phase": phase,
+        "frequency_hz": float((phase[-1] - phase[0]) / (_TWO_PI * seconds)),
+        "base_frequency_hz": float(base_omega.mean() / _TWO_PI),
+        "amplitude_m": draw.amplitude,
+        "period_jitter": part.period_jitter,
+        "harmonics": [draw.shape.h2, draw.shape.h3],
+        "stroke_asymmetry": draw.shape.asym * 2.0 / math.pi,
+        "dwell": draw.dwell_fraction,
+        "principal_share": share,
+        "noise_m": draw.noise,
+        "centre_drift_m": drift_m,
+        "offset_m": draw.offset.tolist(),
+        "axis": axis.tolist(),
+        "coupled": session.coupled,
+        "coupling": float(coupling),
+        "gaps": [[s, n] for s, n in gaps],
+    }
+    return Trajectory(
+        positions=positions,
+        rate=rate,
+        group=g + 1,
+        participant=p + 1,
+        condition=name,
+        trial=t + 1,
+        source="synthetic",
+        marker="finger",
+        extra=extra,
+    )
+
+
 def generate(cfg: SyntheticConfig | None = None) -> list[Trajectory]:
     """The synthetic protocol dataset, deterministic from ``cfg.seed``.
 
@@ -548,84 +661,16 @@ def generate(cfg: SyntheticConfig | None = None) -> list[Trajectory]:
     burn = int(round(BURN_IN_S * rate))
     n_p = cfg.participants
     parts = {(g, p): _participant(cfg, g, p) for g in range(cfg.groups) for p in range(n_p)}
-
-    sessions: list[tuple[int, str, int, _Session]] = []
-    for g in range(cfg.groups):
-        for name in cfg.conditions:
-            coupled = _is_coupled(name)
-            for t in range(cfg.trials):
-                rng = _rng(cfg.seed, _SESSION, g, _condition_key(name), t)
-                samples = int(round(rng.uniform(*cfg.duration_s) * rate))
-                tempo_drift = _unit_noise(rng, burn + samples, rate, knot_s=8.0)
-                tempo_factor = math.exp(rng.normal(0.0, 0.05))
-                sessions.append((g, name, t, _Session(samples, coupled, tempo_drift, tempo_factor)))
-
-    length = burn + max(s.samples for *_, s in sessions)
-    cycles = _max_cycles(cfg, length)
-    b = len(sessions)
-    omega = np.empty((b, n_p, length))
-    period = np.ones((b, n_p, cycles))
-    phase0 = np.empty((b, n_p))
-    coupling = np.zeros(b)
-    draws: list[list[_TrialDraw]] = []
-    for row, (g, name, t, session) in enumerate(sessions):
-        total = burn + session.samples
-        row_draws = [_trial_draw(cfg, parts[g, p], (g, p, _condition_key(name), t), total) for p in range(n_p)]
-        draws.append(row_draws)
-        freq = np.array([d.frequency for d in row_draws])
-        drift = np.stack([d.drift for d in row_draws])
-        if session.coupled:
-            w = cfg.tempo_consensus
-            tempo = math.exp(np.log(freq).mean()) * session.tempo_factor
-            tempo = float(np.clip(tempo, cfg.frequency_hz[0] * (1 + cfg.frequency_drift), cfg.frequency_hz[1] / (1 + cfg.frequency_drift)))
-            freq = tempo**w * freq ** (1.0 - w)
-            drift = w * session.tempo_drift[None, :] + (1.0 - w) * drift
-            coupling[row] = cfg.coupling
-        drift = drift * np.array([parts[g, p].irregularity for p in range(n_p)])[:, None]
-        rad = _TWO_PI * freq[:, None] * (1.0 + cfg.frequency_drift * drift)
-        omega[row, :, :total] = rad
-        omega[row, :, total:] = rad[:, -1:]
-        own = _max_cycles(cfg, total)
-        period[row, :, :own] = np.stack([d.period_factors for d in row_draws])
-        phase0[row] = [d.phase0 for d in row_draws]
-    phases = _integrate(omega, period, phase0, coupling, rate)
+    sessions = _sessions(cfg, burn)
+    latent = _latent_inputs(cfg, parts, sessions, burn)
+    phases = _integrate(latent.omega, latent.period, latent.phase0, latent.coupling, rate)
 
     by_key = {}
-    for row in range(b):
-        g, name, t, session = sessions[row]
+    for row, (g, name, t, session) in enumerate(sessions):
         for p in range(n_p):
-            draw = draws[row][p]
             phase = phases[row, p, burn : burn + session.samples]
             phase = phase - _TWO_PI * math.floor(phase[0] / _TWO_PI)
-            positions, axis, share, drift_m, gaps = _positions(cfg, parts[g, p], draw, phase)
-            seconds = (session.samples - 1) / rate
-            extra = {
-                "latent_phase": phase,
-                "frequency_hz": float((phase[-1] - phase[0]) / (_TWO_PI * seconds)),
-                "base_frequency_hz": float(omega[row, p, burn : burn + session.samples].mean() / _TWO_PI),
-                "amplitude_m": draw.amplitude,
-                "period_jitter": parts[g, p].period_jitter,
-                "harmonics": [draw.shape.h2, draw.shape.h3],
-                "stroke_asymmetry": draw.shape.asym * 2.0 / math.pi,
-                "dwell": draw.dwell_fraction,
-                "principal_share": share,
-                "noise_m": draw.noise,
-                "centre_drift_m": drift_m,
-                "offset_m": draw.offset.tolist(),
-                "axis": axis.tolist(),
-                "coupled": session.coupled,
-                "coupling": float(coupling[row]),
-                "gaps": [[s, n] for s, n in gaps],
-            }
-            by_key[g, p, cfg.conditions.index(name), t] = Trajectory(
-                positions=positions,
-                rate=rate,
-                group=g + 1,
-                participant=p + 1,
-                condition=name,
-                trial=t + 1,
-                source="synthetic",
-                marker="finger",
-                extra=extra,
-            )
+            base_omega = latent.omega[row, p, burn : burn + session.samples]
+            by_key[g, p, cfg.conditions.index(name), t] = _trajectory(
+                cfg, parts[g, p], latent.draws[row][p], session, phase, base_omega, latent.coupling[row], (g, p, name, t))
     return [by_key[key] for key in sorted(by_key)]
