@@ -8,7 +8,6 @@ and are normalised by the checkpoint's own normaliser, fitted on train + val onl
 
 from __future__ import annotations
 
-import functools
 import logging
 import random
 import shutil
@@ -258,9 +257,46 @@ def train_estimator(cfg: DictConfig, run: Run) -> None:
     (``checkpoints/training_state.pt``); with ``resume=true`` training continues from it at
     the next step, bit for bit the run that was not interrupted.
     """
-    train_cfg = cfg.trainer.supervised
     torch.manual_seed(cfg.seed)
     start = time.perf_counter()
+    training = prepare_training(cfg, run, start)
+    progress, resumed_from = start_or_resume(training)
+    for epoch in range(progress.epoch, cfg.trainer.supervised.epochs):
+        train_epoch(training, progress, epoch)
+        end_epoch(training, progress, epoch)
+    record_training(training, progress, run, start, resumed_from)
+
+
+@dataclass
+class EstimatorTraining:
+    """What a training run of the estimator works with (:func:`prepare_training`)."""
+
+    cfg: DictConfig
+    sets: dict[str, WindowSet]
+    estimator: TrainedEstimator
+    optimiser: torch.optim.Optimizer
+    scheduler: torch.optim.lr_scheduler.LRScheduler
+    logger: object  # a torchrl logger
+    generator: torch.Generator  # draws the validation rows, then each epoch's order
+    val_rows: torch.Tensor
+    steps_per_epoch: int
+    checkpoint: Path  # the best epoch's estimator checkpoint
+    state_path: Path  # the training state
+    origin: dict  # what the checkpoint's info says of a fine-tuning parent ({}: none)
+
+    def save(self, progress: Progress) -> None:
+        save_estimator_state(self.state_path, self.cfg, progress, self.estimator, self.optimiser, self.scheduler,
+                             self.logger, self.generator)
+
+    def validation_loss(self) -> float:
+        return validation_loss(self.estimator, self.sets["val"], self.val_rows, self.cfg.trainer.supervised.loss)
+
+
+def prepare_training(cfg: DictConfig, run: Run, start: float) -> EstimatorTraining:
+    """The windows, the estimator (fresh, or the fine-tuning parent), its optimiser, schedule and
+    logger, and the seeded generator with the validation rows drawn from it; ``start``: when
+    the stage began (for the log)."""
+    train_cfg = cfg.trainer.supervised
     parent = fine_tuning_parent(cfg)
     sets, normaliser, rate = build_window_sets(cfg)
     log.info("windows: %d train, %d val (%.1f s to prepare)", len(sets["train"]), len(sets["val"]), time.perf_counter() - start)
@@ -277,64 +313,88 @@ def train_estimator(cfg: DictConfig, run: Run) -> None:
     per_epoch = min(train_cfg.windows_per_epoch or len(sets["train"]), len(sets["train"]))
     steps_per_epoch = max(1, per_epoch // train_cfg.batch_size)
     scheduler = make_scheduler(optimiser, train_cfg.lr_schedule, steps_per_epoch * train_cfg.epochs)
+    return EstimatorTraining(cfg, sets, estimator, optimiser, scheduler, logger, generator, val_rows, steps_per_epoch,
+                             run.path("checkpoints", "estimator.pt"), training_state_path(cfg, run.dir, "estimator"),
+                             origin)
 
-    checkpoint = run.path("checkpoints", "estimator.pt")
-    state_path = training_state_path(cfg, run.dir, "estimator")
-    save = functools.partial(save_estimator_state, state_path, cfg, estimator=estimator, optimiser=optimiser,
-                             scheduler=scheduler, logger=logger, generator=generator)
+
+def start_or_resume(training: EstimatorTraining) -> tuple[Progress, int | None]:
+    """Where training starts: from the training state with ``resume=true`` (and the step it was
+    saved at), else from the beginning; a fine-tuning run that starts logs its parent's loss."""
+    cfg = training.cfg
     progress, resumed_from = Progress(), None
-    if cfg.resume and state_path.is_file():
-        progress = restore_estimator_state(state_path, cfg, estimator, optimiser, scheduler, logger, generator)
+    if cfg.resume and training.state_path.is_file():
+        progress = restore_estimator_state(training.state_path, cfg, training.estimator, training.optimiser,
+                                           training.scheduler, training.logger, training.generator)
         resumed_from = progress.step
-        log.info("resumed from %s: epoch %d, step %d", state_path, progress.epoch + 1, progress.step)
-    if parent is not None and progress.step == 0:  # (a resumed run has moved on from the parent)
-        log.info("epoch 0 (%s): val loss %.5f", train_cfg.init_checkpoint,
-                 validation_loss(estimator, sets["val"], val_rows, train_cfg.loss))
-    for epoch in range(progress.epoch, train_cfg.epochs):
-        estimator.train()
-        if progress.order is None:
-            progress.order = sets["train"].draw(steps_per_epoch * train_cfg.batch_size, generator)
-        batches = progress.order.view(steps_per_epoch, -1)[progress.step_in_epoch :]
-        bar = tqdm(batches, desc=f"epoch {epoch + 1}/{train_cfg.epochs}", disable=not cfg.progress,
-                   initial=progress.step_in_epoch, total=steps_per_epoch)
-        for rows in bar:
-            loss = window_loss(estimator, sets["train"].batch(rows, estimator), train_cfg.loss)
-            optimiser.zero_grad()
-            loss.backward()
-            optimiser.step()
-            scheduler.step()
-            progress.step += 1
-            progress.step_in_epoch += 1
-            progress.running += loss.item()
-            if progress.step % train_cfg.log_every == 0:
-                logger.log_scalar("train/loss", loss.item(), step=progress.step)
-                bar.set_postfix(loss=f"{loss.item():.4f}")
-            mid_epoch = progress.step_in_epoch < steps_per_epoch  # (the epoch end saves anyway)
-            if train_cfg.save_every and progress.step % train_cfg.save_every == 0 and mid_epoch:
-                save(progress)
-        val_loss = validation_loss(estimator, sets["val"], val_rows, train_cfg.loss)
-        train_loss = progress.running / steps_per_epoch
-        logger.log_scalar("val/loss", val_loss, step=progress.step)
-        progress.history.append({"epoch": epoch + 1, "train_loss": train_loss, "val_loss": val_loss})
-        log.info("epoch %d: train loss %.5f, val loss %.5f", epoch + 1, train_loss, val_loss)
-        if val_loss < progress.best:
-            progress.best = val_loss
-            estimator.save(checkpoint, epoch=epoch + 1, val_loss=val_loss, experiment=cfg.name, seed=cfg.seed,
-                           **origin)
-        progress.epoch, progress.step_in_epoch, progress.order, progress.running = epoch + 1, 0, None, 0.0
-        if train_cfg.save_every:
-            save(progress)  # after the best checkpoint: a resumed run never misses it
+        log.info("resumed from %s: epoch %d, step %d", training.state_path, progress.epoch + 1, progress.step)
+    if training.origin and progress.step == 0:  # (a resumed run has moved on from the parent)
+        log.info("epoch 0 (%s): val loss %.5f", cfg.trainer.supervised.init_checkpoint, training.validation_loss())
+    return progress, resumed_from
 
-    if train_cfg.checkpoint:
-        Path(train_cfg.checkpoint).parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(checkpoint, train_cfg.checkpoint)
+
+def train_epoch(training: EstimatorTraining, progress: Progress, epoch: int) -> None:
+    """The optimiser steps of ``epoch`` (from ``progress.step_in_epoch`` on, in the order drawn
+    for it), the train loss logged every ``log_every`` steps, a training state saved every
+    ``save_every`` within the epoch."""
+    cfg, train_cfg, estimator = training.cfg, training.cfg.trainer.supervised, training.estimator
+    steps_per_epoch = training.steps_per_epoch
+    estimator.train()
+    if progress.order is None:
+        progress.order = training.sets["train"].draw(steps_per_epoch * train_cfg.batch_size, training.generator)
+    batches = progress.order.view(steps_per_epoch, -1)[progress.step_in_epoch :]
+    bar = tqdm(batches, desc=f"epoch {epoch + 1}/{train_cfg.epochs}", disable=not cfg.progress,
+               initial=progress.step_in_epoch, total=steps_per_epoch)
+    for rows in bar:
+        loss = window_loss(estimator, training.sets["train"].batch(rows, estimator), train_cfg.loss)
+        training.optimiser.zero_grad()
+        loss.backward()
+        training.optimiser.step()
+        training.scheduler.step()
+        progress.step += 1
+        progress.step_in_epoch += 1
+        progress.running += loss.item()
+        if progress.step % train_cfg.log_every == 0:
+            training.logger.log_scalar("train/loss", loss.item(), step=progress.step)
+            bar.set_postfix(loss=f"{loss.item():.4f}")
+        mid_epoch = progress.step_in_epoch < steps_per_epoch  # (the epoch end saves anyway)
+        if train_cfg.save_every and progress.step % train_cfg.save_every == 0 and mid_epoch:
+            training.save(progress)
+
+
+def end_epoch(training: EstimatorTraining, progress: Progress, epoch: int) -> None:
+    """After ``epoch``'s steps: the validation loss, the history, the checkpoint if it is the
+    best so far, and then the training state."""
+    cfg = training.cfg
+    val_loss = training.validation_loss()
+    train_loss = progress.running / training.steps_per_epoch
+    training.logger.log_scalar("val/loss", val_loss, step=progress.step)
+    progress.history.append({"epoch": epoch + 1, "train_loss": train_loss, "val_loss": val_loss})
+    log.info("epoch %d: train loss %.5f, val loss %.5f", epoch + 1, train_loss, val_loss)
+    if val_loss < progress.best:
+        progress.best = val_loss
+        training.estimator.save(training.checkpoint, epoch=epoch + 1, val_loss=val_loss, experiment=cfg.name,
+                                seed=cfg.seed, **training.origin)
+    progress.epoch, progress.step_in_epoch, progress.order, progress.running = epoch + 1, 0, None, 0.0
+    if cfg.trainer.supervised.save_every:
+        training.save(progress)  # after the best checkpoint: a resumed run never misses it
+
+
+def record_training(training: EstimatorTraining, progress: Progress, run: Run, start: float,
+                    resumed_from: int | None) -> None:
+    """Copy the best checkpoint where ``trainer.supervised.checkpoint`` says, plot the learning
+    curve and record the training in the run's results (``start``: when the stage began)."""
+    checkpoint, copy = training.checkpoint, training.cfg.trainer.supervised.checkpoint
+    if copy:
+        Path(copy).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(checkpoint, copy)
     plot_learning_curve(progress.history, run.path("figures", "learning_curve.png"))
     run.artifacts["estimator_checkpoint"] = str(checkpoint)
     run.record({
         "estimator_training": {
             "history": progress.history,
             "best_val_loss": progress.best,
-            "train_windows": len(sets["train"]),
+            "train_windows": len(training.sets["train"]),
             "seconds": time.perf_counter() - start,
             "checkpoint": str(checkpoint),
             **({"resumed_from_step": resumed_from} if resumed_from is not None else {}),
