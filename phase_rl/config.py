@@ -13,6 +13,7 @@ from pathlib import Path
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
+from phase_rl.cli import CONF_DIR
 from phase_rl.data.config import DataConfig
 from phase_rl.envs.config import KuramotoEnvConfig
 from phase_rl.errors import PhaseRLError
@@ -41,9 +42,8 @@ class Config:
 
 ConfigStore.instance().store(name="base_config", node=Config)
 
-
-#: The package's Hydra config directory (shipped inside the wheel).
-CONF_DIR = str(Path(__file__).resolve().parent / "conf")
+# CONF_DIR, the package's Hydra config directory, is defined in phase_rl.cli (no torch there),
+# where `python -m phase_rl.train` reads it before the schemas load; it is re-exported here.
 
 
 def group_option(group: str, option: str, key: str) -> DictConfig:

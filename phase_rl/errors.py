@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import sys
-from typing import Callable
+from collections.abc import Callable
+from typing import TextIO
 
 
 class PhaseRLError(Exception):
@@ -22,12 +23,15 @@ class CheckpointError(PhaseRLError):
     """A checkpoint that is missing, of another version, or of another shape."""
 
 
-def run_command(command: Callable[[list[str]], str], argv: list[str] | None = None) -> int:
-    """Run a ``key=value`` command: print its one-line summary and return 0, or print one
-    ``error: ...`` line on stderr and return 2 for a user's mistake."""
+def run_command(
+    command: Callable[[list[str]], str], argv: list[str] | None = None, *, summary: TextIO | None = None
+) -> int:
+    """Run a ``key=value`` command: print its summary (on ``summary``, default stdout) and
+    return 0, or print one ``error: ...`` line on stderr and return 2 for a user's mistake."""
     try:
-        print(command(sys.argv[1:] if argv is None else argv))
+        text = command(sys.argv[1:] if argv is None else argv)
     except PhaseRLError as error:
-        print(f"error: {error}", file=sys.stderr)
+        print(f"error: {' '.join(str(error).split())}", file=sys.stderr)
         return 2
+    print(text, file=summary or sys.stdout)
     return 0

@@ -15,48 +15,80 @@ The step itself and its serving backends live in :mod:`phase_rl.serving`.
 
 from __future__ import annotations
 
-import json
 import sys
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
-import torch
-from omegaconf import OmegaConf
-from omegaconf.errors import OmegaConfBaseException
+from phase_rl import cli
+from phase_rl.cli import option
+from phase_rl.errors import PhaseRLError
 
-from phase_rl.errors import PhaseRLError, run_command
-from phase_rl.modules.lstm import TrainedEstimator
-from phase_rl.run import atomic_write, atomic_write_text
-from phase_rl.serving.backends import FORMATS, interface, onnx_bytes, torchscript_module
+#: The export formats (phase_rl.serving.backends.FORMATS, named here so that the arguments are
+#: checked before torch loads) and the modules each needs beyond torch.
+FORMATS = ("onnx", "torchscript")
+NEEDS = {"onnx": ("onnx", "onnxscript"), "torchscript": ()}
 
 
 @dataclass
 class ExportConfig:
-    format: str = "onnx"
-    output: str = "???"
-    checkpoint: str | None = None
+    format: str = option("onnx", "onnx (extra phase_rl[export]) or torchscript")
+    output: str = option("???", "the file to write; the interface JSON goes beside it as OUTPUT.json")
+    checkpoint: str | None = option(None, "estimator checkpoint; null: the one shipped with phase_rl")
+
+
+COMMAND = cli.Command(
+    "export",
+    __doc__,
+    ExportConfig,
+    examples=(
+        "python -m phase_rl.export format=onnx output=phase_step.onnx",
+        "python -m phase_rl.export format=torchscript output=phase_step.pt",
+        "python -m phase_rl.export output=finetuned.onnx checkpoint=outputs/estimator/RUN/checkpoints/estimator.pt",
+    ),
+)
 
 
 def parse(argv: list[str]) -> ExportConfig:
-    try:
-        cfg = OmegaConf.merge(OmegaConf.structured(ExportConfig), OmegaConf.from_dotlist(argv))
-        if OmegaConf.is_missing(cfg, "output"):
-            raise PhaseRLError("missing output=...; usage: python -m phase_rl.export format=onnx|torchscript output=PATH")
-        cfg = OmegaConf.to_object(cfg)
-    except OmegaConfBaseException as error:
-        raise PhaseRLError(str(error).splitlines()[0]) from None
+    cfg = cli.parse(COMMAND, argv)
     if cfg.format not in FORMATS:
         raise PhaseRLError(f"format={cfg.format}: not one of {', '.join(FORMATS)}")
     return cfg
 
 
+def check(cfg: ExportConfig) -> str | None:
+    """Before torch loads: the format's extra, the checkpoint, both output paths. Returns a
+    note for the summary (the output's folder is created) or None."""
+    cli.require(NEEDS[cfg.format], f"format={cfg.format}", "export")
+    cli.check_checkpoint("checkpoint", cfg.checkpoint)
+    cli.check_output("output", cfg.output + ".json")
+    return cli.check_output("output", cfg.output)
+
+
+def _onnx_model(estimator) -> bytes:
+    from phase_rl.serving.backends import onnx_bytes
+
+    try:
+        return onnx_bytes(estimator)
+    except ImportError as error:  # installed but broken (or blocked): the same advice
+        raise PhaseRLError(f'format=onnx needs onnx and onnxscript: pip install "phase_rl[export]" ({error})') from None
+
+
 def export(cfg: ExportConfig) -> str:
     """Write the export and its interface JSON (both atomically); returns the summary line."""
+    note = check(cfg)
+    import json
+    import warnings
+
+    import torch
+
+    from phase_rl.modules.lstm import TrainedEstimator
+    from phase_rl.run import atomic_write, atomic_write_text
+    from phase_rl.serving.backends import interface, torchscript_module
+
     estimator = TrainedEstimator.load(cfg.checkpoint)
     output = Path(cfg.output)
     if cfg.format == "onnx":
-        model = onnx_bytes(estimator)
+        model = _onnx_model(estimator)
         atomic_write(output, lambda handle: handle.write(model))
     else:
         module = torchscript_module(estimator)
@@ -66,11 +98,14 @@ def export(cfg: ExportConfig) -> str:
     spec = interface(estimator, cfg.format, cfg.checkpoint or "shipped")
     atomic_write_text(output.with_name(output.name + ".json"), json.dumps(spec, indent=2, allow_nan=False) + "\n")
     size = output.stat().st_size / 1024
-    return f"{output}: {cfg.format} step of the estimator ({size:.0f} KB), interface in {output.name}.json"
+    return (
+        f"{output}: {cfg.format} step of the estimator ({size:.0f} KB), interface in {output.name}.json"
+        + (f"; {note}" if note else "")
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_command(lambda args: export(parse(args)), argv)
+    return cli.main(COMMAND, lambda args: export(parse(args)), argv)
 
 
 if __name__ == "__main__":

@@ -35,22 +35,33 @@ from pathlib import Path
 from typing import Any
 
 from omegaconf import OmegaConf
-from omegaconf.errors import OmegaConfBaseException
 
-from phase_rl.errors import PhaseRLError, run_command
+from phase_rl import cli
+from phase_rl.cli import option
+from phase_rl.errors import PhaseRLError
 from phase_rl.run import atomic_write, atomic_write_text
-
-USAGE = "usage: python -m phase_rl.report DIR [metrics=a,b] [metric=NAME] [x=KEY] [plot=false]"
-OPTION = re.compile(r"[A-Za-z_][A-Za-z0-9_.]*=")
 
 
 @dataclass
 class ReportConfig:
-    dir: str = "???"
-    metrics: str | None = None  # comma-separated keys or glob patterns; None: the default columns
-    metric: str | None = None  # plotted metric; None: the first metric column
-    x: str | None = None  # swept key on the x axis; None: the first swept key other than seed
-    plot: bool = True
+    dir: str = option("???", "the multirun directory (python -m phase_rl.train -m ...) or one run directory")
+    metrics: str | None = option(None, "columns: comma-separated keys or glob patterns ('*': all); null: the default columns")
+    metric: str | None = option(None, "the plotted metric; null: the first metric column")
+    x: str | None = option(None, "the swept key on the plot's x axis; null: the first swept key other than seed")
+    plot: bool = option(True, "draw DIR/report_<metric>_vs_<x>.png")
+
+
+COMMAND = cli.Command(
+    "report",
+    __doc__,
+    ReportConfig,
+    examples=(
+        "python -m phase_rl.report multirun/estimator/2025-01-01_12-00-00",
+        "python -m phase_rl.report DIR 'metrics=*' plot=false",
+        "python -m phase_rl.report DIR metrics='groups.*.dqn.r_mean' x=trainer.dqn.lr",
+    ),
+    positional="dir",
+)
 
 
 @dataclass
@@ -69,21 +80,7 @@ class Job:
 
 
 def parse(argv: list[str]) -> ReportConfig:
-    positional = [arg for arg in argv if Path(arg).is_dir() or not OPTION.match(arg)]
-    options = [arg for arg in argv if arg not in positional]
-    if len(positional) > 1:
-        raise PhaseRLError(f"one DIR only, got {len(positional)}: {' '.join(positional)}; {USAGE}")
-    try:
-        cfg = OmegaConf.merge(OmegaConf.structured(ReportConfig), OmegaConf.from_dotlist(options))
-        if positional:
-            if not OmegaConf.is_missing(cfg, "dir"):
-                raise PhaseRLError(f"DIR given twice ({positional[0]} and dir={cfg.dir}); {USAGE}")
-            cfg.dir = positional[0]
-        if OmegaConf.is_missing(cfg, "dir"):
-            raise PhaseRLError(f"missing DIR; {USAGE}")
-        return OmegaConf.to_object(cfg)
-    except OmegaConfBaseException as error:
-        raise PhaseRLError(str(error).splitlines()[0]) from None
+    return cli.parse(COMMAND, argv)
 
 
 # --- reading a sweep -------------------------------------------------------------------
@@ -331,6 +328,7 @@ def report(cfg: ReportConfig) -> str:
     root = Path(cfg.dir)
     if not root.is_dir():
         raise PhaseRLError(f"{cfg.dir}: no such directory")
+    cli.writable_folder("report.csv", root)  # before reading the jobs: nothing is done for nothing
     jobs = find_jobs(root)
     if not jobs:
         raise PhaseRLError(f"{cfg.dir}: no jobs in it (no */.hydra/overrides.yaml); is it a multirun directory?")
@@ -368,7 +366,7 @@ def report(cfg: ReportConfig) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_command(lambda args: report(parse(args)), argv)
+    return cli.main(COMMAND, lambda args: report(parse(args)), argv)
 
 
 if __name__ == "__main__":

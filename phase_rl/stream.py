@@ -40,10 +40,10 @@ from dataclasses import dataclass, field
 from typing import TextIO
 
 import numpy as np
-from omegaconf import OmegaConf
-from omegaconf.errors import OmegaConfBaseException
 
-from phase_rl.data.recordings import UNITS, _marker_keys, _select
+from phase_rl import cli
+from phase_rl.cli import option
+from phase_rl.data.recordings import UNITS, marker_keys, select
 from phase_rl.errors import PhaseRLError
 
 #: Longer spellings of the length units that channel metadata uses (XDF MoCap: "millimeters").
@@ -80,55 +80,63 @@ LINGER_S = 0.25
 
 @dataclass
 class CalibrationOptions:
-    samples: int | None = 200  # buffer of the first l samples (a stream has no "whole recording")
+    samples: int | None = option(200, "buffer of the first samples the calibration is fitted on (a stream has no whole recording)")
 
 
 @dataclass
 class LslOptions:
-    name: str | None = None  # input stream name
-    type: str | None = "Mocap"  # input stream type (compared case-insensitively); null: any
-    source_id: str | None = None  # input stream source_id, to tell same-named streams apart
-    timeout_s: float = 10.0  # how long to look for the stream (and for its metadata)
-    output: str | None = None  # outlet name; null: <input name>_phase
-    output_type: str = "Phase"
-    valid_channels: bool = False  # add one 0/1 channel per marker: measured (1) or extrapolated (0)
-    clock_sync: bool | None = None  # map timestamps to this host's clock; null: only if the input is on another host
+    name: str | None = option(None, "input stream name")
+    type: str | None = option("Mocap", "input stream type (compared case-insensitively); null: any")
+    source_id: str | None = option(None, "input stream source_id, to tell same-named streams apart")
+    timeout_s: float = option(10.0, "how long to look for the stream (and for its metadata)")
+    output: str | None = option(None, "outlet name; null: <input name>_phase")
+    output_type: str = option("Phase", "outlet type")
+    valid_channels: bool = option(False, "add one 0/1 channel per marker: measured (1) or extrapolated (0)")
+    clock_sync: bool | None = option(None, "map timestamps to this host's clock; null: only if the input is on another host")
 
 
 @dataclass
 class StreamConfig:
-    source: str = "???"  # lsl | stdin
-    markers: list[str] | None = None  # by label (LSL metadata, stdin header); null: every marker
-    unit: str | None = None  # unit of positions without unit metadata (stdin: m by default)
-    rate: float | None = None  # rate of a stream that does not state one (LSL irregular, stdin)
-    checkpoint: str | None = None
+    source: str = option("???", "lsl or stdin")
+    markers: list[str] | None = option(None, "markers by label (LSL metadata, stdin header); null: every marker")  # noqa: RUF009
+    unit: str | None = option(None, "mm, cm or m of positions without unit metadata (stdin: m by default)")
+    rate: float | None = option(None, "rate (Hz) of a stream that does not state one (LSL irregular, stdin)")
+    checkpoint: str | None = option(None, "estimator checkpoint; null: the one shipped with phase_rl")
     calibration: CalibrationOptions = field(default_factory=CalibrationOptions)
-    zeros_are_gaps: bool = True  # a position of exactly (0, 0, 0) is an occluded marker
-    max_samples: int | None = None  # stop after this many input samples
-    duration_s: float | None = None  # stop after this many seconds
-    header: bool = True  # stdin: write a header line first
-    threads: int = 1  # torch threads (one is fastest for one sample at a time)
-    backend: str = "torch"  # torch | compile | onnxruntime (the same step, compiled or exported: less latency, docs/export.md)
+    zeros_are_gaps: bool = option(True, "a position of exactly (0, 0, 0) is an occluded marker")
+    max_samples: int | None = option(None, "stop after this many input samples")
+    duration_s: float | None = option(None, "stop after this many seconds")
+    header: bool = option(True, "stdin: write a header line first")
+    threads: int = option(1, "torch threads (one is fastest for one sample at a time)")
+    backend: str = option("torch", "torch, compile or onnxruntime: the same step, compiled or exported (docs/export.md)")
     lsl: LslOptions = field(default_factory=LslOptions)
 
 
-USAGE = "usage: python -m phase_rl.stream source=lsl [lsl.name=NAME] | source=stdin"
+BACKENDS = ("torch", "compile", "onnxruntime")
+
+COMMAND = cli.Command(
+    "stream",
+    __doc__,
+    StreamConfig,
+    examples=(
+        "python -m phase_rl.stream source=lsl lsl.type=Mocap markers=[HAN1,WRI]",
+        "cat samples.csv | python -m phase_rl.stream source=stdin unit=mm",
+        "python -m phase_rl.stream source=lsl lsl.name=Vicon backend=onnxruntime duration_s=600",
+    ),
+)
 
 
 def parse(argv: list[str]) -> StreamConfig:
-    try:
-        cfg = OmegaConf.merge(OmegaConf.structured(StreamConfig), OmegaConf.from_dotlist(argv))
-        if OmegaConf.is_missing(cfg, "source"):
-            raise PhaseRLError(f"missing source=lsl or source=stdin; {USAGE}")
-        cfg = OmegaConf.to_object(cfg)
-    except OmegaConfBaseException as error:
-        raise PhaseRLError(str(error).splitlines()[0]) from None
+    """The options, checked before torch (and pylsl) load: values, the checkpoint, the extras."""
+    cfg = cli.parse(COMMAND, argv)
     if cfg.source not in ("lsl", "stdin"):
         raise PhaseRLError(f"source={cfg.source}: must be lsl or stdin")
     if cfg.calibration.samples is None:
         raise PhaseRLError(
             "calibration.samples=null calibrates on a whole recording, which a stream does not have; give a number of samples"
         )
+    if cfg.calibration.samples < 2:
+        raise PhaseRLError(f"calibration.samples={cfg.calibration.samples}: must be >= 2")
     for key in ("max_samples", "duration_s", "rate"):
         value = getattr(cfg, key)
         if value is not None and not value > 0:
@@ -137,6 +145,13 @@ def parse(argv: list[str]) -> StreamConfig:
         raise PhaseRLError(f"lsl.timeout_s={cfg.lsl.timeout_s}: must be >= 0")
     if cfg.markers is not None and len(set(cfg.markers)) != len(cfg.markers):
         raise PhaseRLError(f"markers={cfg.markers}: a marker is named twice")
+    if cfg.backend not in BACKENDS:
+        raise PhaseRLError(f"backend={cfg.backend}: not one of {', '.join(BACKENDS)}")
+    cli.check_checkpoint("checkpoint", cfg.checkpoint)
+    if cfg.source == "lsl":
+        cli.require(["pylsl"], "source=lsl", "stream")
+    if cfg.backend == "onnxruntime":
+        cli.require(["onnxruntime"], "backend=onnxruntime", "export")
     return cfg
 
 
@@ -150,6 +165,7 @@ class Layout:
     markers: tuple[str, ...]
     columns: np.ndarray  # [n, 3] channel index of x, y, z
     scales: np.ndarray  # [n, 3] metres per unit of those channels
+    skipped: tuple[str, ...] = ()  # the markers of the input that markers= did not select
 
 
 def _channel_position(label: str, marker_tag: str = "", type_tag: str = "") -> tuple[str, str] | None:
@@ -237,10 +253,13 @@ def channel_layout(
                         f"{where}: no marker {w!r}: the channels carry no marker labels, so the markers are "
                         f"the channel triples {', '.join(names)}"
                     )
-        picks = [_select(where, names, w, _marker_keys) for w in wanted]
+        picks = [select(where, names, w, marker_keys) for w in wanted]
         if len(set(picks)) != len(picks):
             raise PhaseRLError(f"{where}: markers={list(wanted)} names the same marker twice")
+        skipped = tuple(name for i, name in enumerate(names) if i not in picks)
         names, columns = [names[i] for i in picks], [columns[i] for i in picks]
+    else:
+        skipped = ()
     units = list(units or [""] * count)
     fallback = _length_scale(f"{where}: unit={default_unit}", default_unit)
     scales = []
@@ -256,7 +275,7 @@ def channel_layout(
                 scale = fallback
             row.append(scale)
         scales.append(row)
-    return Layout(tuple(names), np.asarray(columns, dtype=np.intp), np.asarray(scales, dtype=np.float64))
+    return Layout(tuple(names), np.asarray(columns, dtype=np.intp), np.asarray(scales, dtype=np.float64), skipped)
 
 
 def check_rate(where: str, rate: float, model_rate: float) -> None:
@@ -325,6 +344,8 @@ class PhaseStream:
         kept = self.latencies[: min(self.timed, LATENCY_HISTORY)]
         names = ", ".join(m or "(unnamed)" for m in self.layout.markers)
         parts = [f"stream: {self.samples} samples x {self.n} markers ({names}) {source} in {elapsed:.1f} s"]
+        if self.layout.skipped:
+            parts.append(f"skipped markers {', '.join(m or '(unnamed)' for m in self.layout.skipped)} (not in markers=)")
         parts.append(f"first phase at sample {self.first_phase}" if self.first_phase is not None else "no phase yet (warm-up)")
         parts.append(f"{self.extrapolated} marker-samples extrapolated through gaps")
         if self.jumps:
@@ -656,22 +677,22 @@ def _terminate(signum, frame):
     raise _Stop()
 
 
+def _run_until_stopped(cfg: StreamConfig) -> str:
+    try:
+        return run(cfg)
+    except (KeyboardInterrupt, _Stop):
+        return "stream: no samples; stopped: interrupted before the first sample"
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Like :func:`phase_rl.errors.run_command`, but the summary goes to stderr: stdout is data."""
+    """:func:`phase_rl.cli.main`, with the summary on stderr (stdout is data) and SIGTERM as Ctrl-C."""
     in_main = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _terminate) if in_main else None
     try:
-        summary = run(parse(sys.argv[1:] if argv is None else argv))
-    except PhaseRLError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
-    except (KeyboardInterrupt, _Stop):
-        summary = "stream: no samples; stopped: interrupted before the first sample"
+        return cli.main(COMMAND, lambda args: _run_until_stopped(parse(args)), argv, summary=sys.stderr)
     finally:
         if in_main:
             signal.signal(signal.SIGTERM, previous)
-    print(summary, file=sys.stderr)
-    return 0
 
 
 if __name__ == "__main__":

@@ -1,7 +1,12 @@
-"""Entry point: ``python -m phase_rl.train +experiment=NAME [overrides]``.
+"""Train and evaluate: ``python -m phase_rl.train [+experiment=NAME] [key=value ...]``.
+
+    python -m phase_rl.train +experiment=NAME [key=value ...]     one run
+    python -m phase_rl.train -m +experiment=NAME key=a,b [...]    a sweep (docs/sweeps.md)
 
 A run is a list of stages (``stages`` in the config) executed in order in one Hydra
-run directory; each stage records its metrics into ``results.json`` there.
+run directory (printed last; outputs/<name>/<date>); each stage records its metrics into
+results.json there. Any config value can be overridden (model.hidden_size=64, env=group2);
+a misspelt key, a wrong type or an unknown stage is refused in one line before anything runs.
 """
 
 from __future__ import annotations
@@ -12,16 +17,13 @@ import logging
 import sys
 import traceback
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import hydra
-import torch
-from hydra.core.hydra_config import HydraConfig
-from hydra.types import RunMode
-from omegaconf import DictConfig, OmegaConf
-
-from phase_rl.config import CONF_DIR  # (importing it registers the schemas)
 from phase_rl.errors import PhaseRLError
 from phase_rl.run import Run, atomic_write_text
+
+if TYPE_CHECKING:
+    from omegaconf import DictConfig
 
 log = logging.getLogger("phase_rl")
 
@@ -32,6 +34,7 @@ STAGES = {
     "dqn_eval": "phase_rl.trainers.dqn_eval:evaluate_agents",
     "closed_loop": "phase_rl.trainers.closed_loop:run_closed_loop",
     "gap_eval": "phase_rl.trainers.gaps:evaluate_gaps",
+    "error_budget": "phase_rl.trainers.error_budget:evaluate_error_budget",
 }
 
 
@@ -42,16 +45,31 @@ def resolve_stage(name: str):
     return getattr(importlib.import_module(module), function)
 
 
-def run_stages(cfg: DictConfig, run_dir: Path) -> Run:
-    """Run every stage of ``cfg.stages`` in ``run_dir``; returns the finished Run."""
+def check_config(cfg: DictConfig) -> list:
+    """What is refused before a run directory is written: unknown stages, the schemas' own
+    checks, a checkpoint to fine-tune that is missing or does not fit. Returns the stages."""
+    from omegaconf import OmegaConf
+
+    for name in cfg.stages:
+        if name not in STAGES:
+            raise PhaseRLError(f"stages: unknown stage {name!r}; known: {', '.join(STAGES)}")
     stages = [resolve_stage(name) for name in cfg.stages]
-    OmegaConf.to_object(cfg.model)  # the schemas' own checks, before anything is written
+    OmegaConf.to_object(cfg.model)
     OmegaConf.to_object(cfg.trainer)
     OmegaConf.to_object(cfg.transforms)
     if "estimator" in cfg.stages and cfg.trainer.supervised.init_checkpoint is not None:
         from phase_rl.trainers.supervised import fine_tuning_parent
 
         fine_tuning_parent(cfg)  # the checkpoint to fine-tune exists and fits the model
+    return stages
+
+
+def run_stages(cfg: DictConfig, run_dir: Path) -> Run:
+    """Run every stage of ``cfg.stages`` in ``run_dir``; returns the finished Run."""
+    import torch
+    from omegaconf import OmegaConf
+
+    stages = check_config(cfg)
     run = Run(dir=run_dir)
     if cfg.resume:  # the training stages continue from their states (phase_rl.trainers.checkpointing)
         from phase_rl.trainers.checkpointing import check_resumable
@@ -94,8 +112,11 @@ def record_failure(hydra_cfg: DictConfig, run_dir: Path, error: Exception) -> No
     print(f"job {hydra_cfg.job.num} ({' '.join(overrides)}) failed: {message}", file=sys.stderr)
 
 
-@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")
-def main(cfg: DictConfig) -> None:
+def job(cfg: DictConfig) -> None:
+    """One Hydra job (``@hydra.main``'s function): the stages, one line for a user's mistake."""
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
     hydra_cfg = HydraConfig.get()
     run_dir = Path(hydra_cfg.runtime.output_dir)
     try:
@@ -111,5 +132,12 @@ def main(cfg: DictConfig) -> None:
     print(f"run directory: {run_dir}")
 
 
+def main(argv: list[str] | None = None) -> int:
+    """``--help``, the checks of the command line before Hydra, then the job (phase_rl.launch)."""
+    from phase_rl import launch
+
+    return launch.main(argv, doc=__doc__, stages=STAGES, check=check_config, job=job)
+
+
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

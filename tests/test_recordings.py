@@ -12,6 +12,8 @@ from hypothesis import strategies as st
 
 from phase_rl.data.recordings import (
     MAX_ABS_POSITION_M,
+    check_scale,
+    extent,
     list_markers,
     parse_name,
     read_c3d,
@@ -388,6 +390,62 @@ def test_npz_bad_contents(tmp_path):
     with pytest.raises(RecordingError) as info:
         read_recording(garbage)
     assert_error(info, garbage, "not a readable .npz")
+
+
+def test_npz_that_is_not_an_archive_never_suggests_pickle(tmp_path):
+    """numpy's own message for a file it cannot read suggests allow_pickle=, unsafe on any file."""
+    for name, content in [("text.npz", b"positions,rate\n1,2\n"), ("empty.npz", b"")]:
+        (tmp_path / name).write_bytes(content)
+        with pytest.raises(RecordingError) as info:
+            read_recording(tmp_path / name, rate=100)
+        message = assert_error(info, tmp_path / name, "not an .npz file")
+        assert "pickle" not in message
+    np.savez(tmp_path / "objects.npz", positions=np.array([[1, 2, 3]], dtype=object), rate=100.0)
+    with pytest.raises(RecordingError) as info:
+        read_npz(tmp_path / "objects.npz")
+    assert "allow_pickle" not in assert_error(info, tmp_path / "objects.npz", "Python objects")
+
+
+def test_a_directory_is_not_an_unsupported_file_type(tmp_path):
+    folder = tmp_path / "session"
+    folder.mkdir()
+    with pytest.raises(RecordingError) as info:
+        read_recording(folder)
+    assert "unsupported file type" not in assert_error(info, folder, "is a folder")
+
+
+def test_where_the_unit_came_from(tmp_path):
+    values = mm_values(20)
+    stated = read_vicon_csv(write(tmp_path / "u.csv", nexus_lines(values, units="mm")), "HAN1", unit="m")
+    assert stated.extra["unit"] == "mm" and stated.extra["unit_from"] == "file"
+    assert read_vicon_csv(write(tmp_path / "n.csv", nexus_lines(values)), "HAN1").extra["unit_from"] == "default"
+    np.savez(tmp_path / "a.npz", positions=values[:, 0], rate=100.0)
+    assert read_npz(tmp_path / "a.npz").extra == {"format": "npz", "unit": "m", "unit_from": "default"}
+    assert read_npz(tmp_path / "a.npz", unit="mm").extra["unit_from"] == "unit="
+    plain = write(tmp_path / "p.csv", ["x,y,z", "1,2,3", "4,5,6"])
+    assert read_plain_csv(plain, rate=100).extra["unit_from"] == "default"
+
+
+def _swing(seconds: float = 4.0, rate: float = 100.0, amplitude_m: float = 0.15) -> np.ndarray:
+    t = np.arange(int(seconds * rate)) / rate
+    return np.stack([amplitude_m * np.cos(2 * np.pi * t), 0.02 * np.sin(2 * np.pi * t), 1.0 + 0 * t], 1)
+
+
+def test_scale_that_does_not_fit_the_unit_is_refused_naming_unit(tmp_path):
+    np.savez(tmp_path / "mm.npz", positions=_swing() * 1000, rate=100.0)  # mm, no unit key: read as metres
+    with pytest.raises(RecordingError) as info:
+        check_scale(read_npz(tmp_path / "mm.npz"))
+    assert_error(info, tmp_path / "mm.npz", "over 10 m", "NPZ default", "pass unit=mm")
+    plain = write(tmp_path / "m.csv", ["x,y,z", *(f"{x:.6f},{y:.6f},{z:.6f}" for x, y, z in _swing())])  # metres read as mm
+    with pytest.raises(RecordingError) as info:
+        check_scale(read_plain_csv(plain, rate=100))
+    assert_error(info, plain, "under 1 mm", "pass unit=m")
+    fine = read_npz(tmp_path / "mm.npz", unit="mm")
+    assert check_scale(fine) is fine and extent(fine.positions) == pytest.approx(0.3, rel=0.01)
+    spiked = _swing()
+    spiked[7] = [400.0, 0.0, 1.0]  # one corrupt sample does not make the movement 400 m wide
+    np.savez(tmp_path / "spike.npz", positions=spiked, rate=100.0)
+    check_scale(read_npz(tmp_path / "spike.npz"))
 
 
 # --------------------------------------------------------------------------- folders and names

@@ -19,6 +19,9 @@ that the entry points can print it as ``error: <message>``.
 
 Units and rates written in a file always win; the ``unit=`` and ``rate=`` arguments only
 fill in what a file does not state (so one call can read a folder of mixed files).
+``extra["unit_from"]`` says where a trajectory's unit came from (``file``, ``unit=`` or the
+reader's ``default``), and :func:`check_scale` refuses a movement whose extent does not fit
+its unit (an NPZ in mm without a ``unit`` key, read as metres).
 """
 
 from __future__ import annotations
@@ -45,8 +48,13 @@ __all__ = [
     "read_plain_csv",
     "read_npz",
     "parse_name",
+    "select",
+    "marker_keys",
+    "check_scale",
+    "extent",
     "SUPPORTED_SUFFIXES",
     "MAX_ABS_POSITION_M",
+    "PLAUSIBLE_EXTENT_M",
     "MAX_FRAME_GAP",
 ]
 
@@ -58,6 +66,11 @@ UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 
 #: A coordinate farther than this from the origin (metres) is a corrupt value, not a position.
 MAX_ABS_POSITION_M = 1e6
+
+#: The extent of a movement (metres along its main direction, 1st to 99th percentile of
+#: the seen samples) outside of which :func:`check_scale` takes the unit to be wrong:
+#: a hand oscillating over hundreds of metres is in mm read as metres, over microns the reverse.
+PLAUSIBLE_EXTENT_M = (1e-3, 10.0)
 
 #: The longest run of missing frame numbers that is filled with NaN rows; a longer jump
 #: is reported as a corrupt frame number rather than allocated.
@@ -162,6 +175,11 @@ def _unit_scale(where: str, unit: str | None, default: str) -> tuple[str, float]
     return key, UNITS[key]
 
 
+def _unit_from(stated: bool, given: str | None) -> str:
+    """Where a unit came from, for ``extra["unit_from"]``: the file, ``unit=`` or the reader's default."""
+    return "file" if stated else "unit=" if given else "default"
+
+
 def _check_rate(where: str, value: object) -> float:
     try:
         rate = float(value)  # type: ignore[arg-type]
@@ -184,7 +202,7 @@ def _check_magnitude(path, positions: np.ndarray, locate) -> None:
         )
 
 
-def _select(path, names: Sequence[str], wanted: str | None, keys, what: str = "marker") -> int:
+def select(path, names: Sequence[str], wanted: str | None, keys, what: str = "marker") -> int:
     """Index of the name that ``wanted`` designates.
 
     ``keys(name)`` lists the spellings a name answers to (full name first). With
@@ -208,7 +226,7 @@ def _select(path, names: Sequence[str], wanted: str | None, keys, what: str = "m
     raise _fail(path, f"no {what} {wanted!r}; {what}s: {listing}")
 
 
-def _marker_keys(name: str) -> tuple[str, ...]:
+def marker_keys(name: str) -> tuple[str, ...]:
     """``Subject:HAN1`` answers to itself and to ``HAN1``."""
     return (name, name.rsplit(":", 1)[-1].strip())
 
@@ -339,6 +357,12 @@ def _units_row(path, line: int, cells: Sequence[str], cols: Sequence[int], fallb
     return names, scales
 
 
+def _units_stated(table, cols: Sequence[int]) -> bool:
+    """Whether the units row of a table states the unit of any of the columns ``cols``."""
+    cells = table.units_cells or []
+    return any(c < len(cells) and cells[c] for c in cols)
+
+
 def _is_units_row(cells: Sequence[str]) -> bool:
     """A units row (``,mm,mm,mm`` or ``,,rad,...``) has no frame number and some text."""
     return bool(cells) and cells[0] == "" and any(cells)
@@ -456,11 +480,12 @@ def read_vicon_csv(path: str | Path, marker: str | None = None, *, unit: str | N
         with NaN rows, so row ``i`` is frame ``first_frame + i`` (``extra["first_frame"]``).
     """
     table = _vicon_table(path)
-    index = _select(path, table.names, marker, _marker_keys)
+    index = select(path, table.names, marker, marker_keys)
     cols = table.xyz[index]
     units, scales = _units_row(path, table.units_line, table.units_cells or [], cols, unit, "mm")
     positions, first = _read_frames(path, table.rows, table.ncols, cols, scales)
-    return _make(path, positions, table.rate, table.names[index], format="vicon", unit=units[0], first_frame=first)
+    return _make(path, positions, table.rate, table.names[index], format="vicon", unit=units[0],
+                 unit_from=_unit_from(_units_stated(table, cols), unit), first_frame=first)
 
 
 # --------------------------------------------------------------------------- Objects
@@ -535,11 +560,12 @@ def read_objects_csv(path: str | Path, name: str | None = None, *, unit: str | N
         Translation in metres; the rotations are not read.
     """
     table = _objects_table(path)
-    index = _select(path, table.names, name, _object_keys, "object")
+    index = select(path, table.names, name, _object_keys, "object")
     cols = table.xyz[index]
     units, scales = _units_row(path, table.units_line, table.units_cells or [], cols, unit, "mm")
     positions, first = _read_frames(path, table.rows, table.ncols, cols, scales)
-    return _make(path, positions, table.rate, table.names[index], format="objects", unit=units[0], first_frame=first)
+    return _make(path, positions, table.rate, table.names[index], format="objects", unit=units[0],
+                 unit_from=_unit_from(_units_stated(table, cols), unit), first_frame=first)
 
 
 # --------------------------------------------------------------------------- C3D
@@ -596,8 +622,9 @@ def read_c3d(path: str | Path, marker: str | None = None, *, unit: str | None = 
     """
     c3d, point, labels = _open_c3d(path)
     _check_duplicates(str(path), labels)
-    index = _select(path, labels, marker, _marker_keys)
-    unit_name, scale = _unit_scale(f"{path}: POINT:UNITS", str(_param(point, "UNITS") or "").strip() or None, unit or "mm")
+    index = select(path, labels, marker, marker_keys)
+    stated = str(_param(point, "UNITS") or "").strip() or None
+    unit_name, scale = _unit_scale(f"{path}: POINT:UNITS", stated, unit or "mm")
     rate = _param(point, "RATE")
     if rate is None:
         rate = c3d["header"]["points"]["frame_rate"]
@@ -616,7 +643,8 @@ def read_c3d(path: str | Path, marker: str | None = None, *, unit: str | None = 
         metres = data * scale
     _check_magnitude(path, metres, lambda r, a: f"{path}: marker {labels[index]!r} frame {first + r} axis {'xyz'[a]}")
     metres[~seen | ~np.isfinite(metres).all(axis=1)] = np.nan
-    return _make(path, metres, rate, labels[index], format="c3d", unit=unit_name, first_frame=first)
+    return _make(path, metres, rate, labels[index], format="c3d", unit=unit_name,
+                 unit_from=_unit_from(stated is not None, unit), first_frame=first)
 
 
 # --------------------------------------------------------------------------- plain CSV / NPZ
@@ -632,23 +660,8 @@ def _plain_header(cells: Sequence[str]) -> bool | None:
     return _PLAIN_HEADERS.get(key)
 
 
-@_guard
-def read_plain_csv(path: str | Path, unit: str | None = None, rate: float | None = None) -> Trajectory:
-    """Read a plain CSV of one trajectory.
-
-    Parameters
-    ----------
-    path : str or Path
-        Header ``t,x,y,z`` (seconds; the rate is derived from ``t``, whose steps must be
-        uniform within 1 %) or ``x,y,z`` (then ``rate`` is required). Blank or ``nan``
-        coordinates are occluded samples; blank lines may only end the file.
-    unit : {"mm", "cm", "m"}, optional
-        Unit of x, y, z (default mm).
-    rate : float, optional
-        Sampling rate in Hz for an ``x,y,z`` file; ignored when there is a ``t`` column.
-    """
-    unit_name, scale = _unit_scale(f"{path}: unit=", unit, "mm")
-    rows = _rows(path)
+def _plain_table(path, rows) -> tuple[int, bool]:
+    """``(header line, has a t column)`` of a plain CSV, from its first non-blank row."""
     header = None
     for line, cells in rows:
         if not _blank(cells):
@@ -656,16 +669,21 @@ def read_plain_csv(path: str | Path, unit: str | None = None, rate: float | None
             break
     if header is None:
         raise _fail(path, "is empty; expected a CSV with header 't,x,y,z' or 'x,y,z'")
-    has_t = _plain_header(header[1])
+    line, cells = header
+    has_t = _plain_header(cells)
     if has_t is None:
-        names = [c.lower() for c in header[1] if c]
+        names = [c.lower() for c in cells if c]
         twice = sorted({c for c in names if names.count(c) > 1})
         if twice:
-            raise _fail(f"{path}:{header[0]}", f"header {_show(','.join(header[1]))} repeats column {twice[0]!r}; expected 't,x,y,z' or 'x,y,z'")
-        raise _fail(f"{path}:{header[0]}", f"header {_show(','.join(header[1]))} is not 't,x,y,z' or 'x,y,z'")
+            raise _fail(f"{path}:{line}", f"header {_show(','.join(cells))} repeats column {twice[0]!r}; expected 't,x,y,z' or 'x,y,z'")
+        raise _fail(f"{path}:{line}", f"header {_show(','.join(cells))} is not 't,x,y,z' or 'x,y,z'")
+    return line, has_t
+
+
+def _plain_rows(path, rows, has_t: bool) -> tuple[list[float], list[tuple[float, ...]], list[int]]:
+    """Times (if ``has_t``), ``(x, y, z)`` values and line numbers of the data rows of a plain CSV."""
     ncols = 4 if has_t else 3
     cols = (1, 2, 3) if has_t else (0, 1, 2)
-
     times: list[float] = []
     values: list[tuple[float, ...]] = []
     lines: list[int] = []
@@ -687,34 +705,91 @@ def read_plain_csv(path: str | Path, unit: str | None = None, rate: float | None
             times.append(t)
         values.append(tuple(_number(path, line, c, cells[c]) for c in cols))
         lines.append(line)
+    return times, values, lines
 
+
+def _rate_of_times(path, times: list[float], lines: list[int]) -> float | None:
+    """The rate of a uniform ``t`` column (steps within 1 % of their median); None under 2 rows."""
+    if len(times) < 2:
+        return None  # too short to matter: require_data rejects it
+    dt = np.diff(np.asarray(times))
+    if (dt <= 0).any():
+        k = int(np.argmax(dt <= 0))
+        raise _fail(f"{path}:{lines[k + 1]}", f"t = {times[k + 1]:g} after t = {times[k]:g} (times must increase)")
+    step = float(np.median(dt))
+    off = np.abs(dt - step) > 0.01 * step
+    if off.any():
+        k = int(np.argmax(off))
+        raise _fail(
+            f"{path}:{lines[k + 1]}",
+            f"t steps by {dt[k]:g} s where the median step is {step:g} s (t must be uniform within 1 %)",
+        )
+    return 1.0 / step
+
+
+@_guard
+def read_plain_csv(path: str | Path, unit: str | None = None, rate: float | None = None) -> Trajectory:
+    """Read a plain CSV of one trajectory.
+
+    Parameters
+    ----------
+    path : str or Path
+        Header ``t,x,y,z`` (seconds; the rate is derived from ``t``, whose steps must be
+        uniform within 1 %) or ``x,y,z`` (then ``rate`` is required). Blank or ``nan``
+        coordinates are occluded samples; blank lines may only end the file.
+    unit : {"mm", "cm", "m"}, optional
+        Unit of x, y, z (default mm).
+    rate : float, optional
+        Sampling rate in Hz for an ``x,y,z`` file; ignored when there is a ``t`` column.
+    """
+    unit_name, scale = _unit_scale(f"{path}: unit=", unit, "mm")
+    rows = _rows(path)
+    _, has_t = _plain_table(path, rows)
+    times, values, lines = _plain_rows(path, rows, has_t)
     if has_t:
-        if len(times) >= 2:
-            dt = np.diff(np.asarray(times))
-            if (dt <= 0).any():
-                k = int(np.argmax(dt <= 0))
-                raise _fail(f"{path}:{lines[k + 1]}", f"t = {times[k + 1]:g} after t = {times[k]:g} (times must increase)")
-            step = float(np.median(dt))
-            off = np.abs(dt - step) > 0.01 * step
-            if off.any():
-                k = int(np.argmax(off))
-                raise _fail(
-                    f"{path}:{lines[k + 1]}",
-                    f"t steps by {dt[k]:g} s where the median step is {step:g} s (t must be uniform within 1 %)",
-                )
-            rate = 1.0 / step
-        else:
-            rate = rate or 1.0  # too short to matter: require_data rejects it below
+        rate = _rate_of_times(path, times, lines) or rate or 1.0
     elif rate is None:
         raise _fail(path, "has no 't' column; pass rate= (Hz)")
     rate = _check_rate(f"{path}: rate", rate)
 
+    cols = (1, 2, 3) if has_t else (0, 1, 2)
     raw = np.asarray(values, dtype=np.float64).reshape(-1, 3)
     with np.errstate(over="ignore", invalid="ignore"):
         metres = raw * scale
     _check_magnitude(path, metres, lambda r, a: f"{path}:{lines[r]}: column {cols[a] + 1}")
     metres[~np.isfinite(metres).all(axis=1)] = np.nan
-    return _make(path, metres, rate, "", format="plain", unit=unit_name)
+    return _make(path, metres, rate, "", format="plain", unit=unit_name, unit_from=_unit_from(False, unit))
+
+
+#: The first bytes of a zip archive (an .npz), of an empty one, and of a single .npy array.
+_ZIP_MAGIC = (b"PK\x03\x04", b"PK\x05\x06")
+_NPY_MAGIC = b"\x93NUMPY"
+
+
+def _npz_arrays(path) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None, np.ndarray | None]:
+    """``positions`` and the optional ``rate``, ``unit``, ``marker`` arrays of an .npz file."""
+    with open(path, "rb") as handle:  # our handle: closed even when np.load fails
+        magic = handle.read(6)
+        if magic.startswith(_NPY_MAGIC):
+            raise _fail(path, "is a single .npy array, expected an .npz with a 'positions' key")
+        if not magic.startswith(_ZIP_MAGIC):
+            raise _fail(path, "is empty, not an .npz file" if not magic else
+                        "is not an .npz file (numpy.savez writes a zip archive; this is not one)")
+        handle.seek(0)
+        try:
+            with np.load(handle, allow_pickle=False) as archive:
+                keys = set(archive.files)
+                if "positions" not in keys:
+                    raise _fail(path, f"has no 'positions' array; keys: {', '.join(sorted(keys)) or 'none'}")
+                return tuple(archive[k] if k in keys else None for k in ("positions", "rate", "unit", "marker"))
+        except RecordingError:
+            raise
+        except ValueError as exc:
+            if "pickle" in str(exc):  # numpy's message would suggest allow_pickle=, which is never safe here
+                raise _fail(path, "holds arrays of Python objects, which are not read (save numeric arrays)") from exc
+            raise _fail(path, f"is not a readable .npz file (ValueError: {exc})") from exc
+        except Exception as exc:  # zipfile.BadZipFile, EOFError, ...
+            raise _fail(path, f"is not a readable .npz file ({type(exc).__name__}: {exc})") from exc
 
 
 @_guard
@@ -732,24 +807,7 @@ def read_npz(path: str | Path, rate: float | None = None, *, unit: str | None = 
     unit : {"mm", "cm", "m"}, optional
         Unit when the file has no ``unit`` key (default m).
     """
-    with open(path, "rb") as handle:  # our handle: closed even when np.load fails
-        try:
-            archive = np.load(handle, allow_pickle=False)
-            if not isinstance(archive, np.lib.npyio.NpzFile):
-                raise _fail(path, "is a single .npy array, expected an .npz with a 'positions' key")
-            with archive:
-                keys = set(archive.files)
-                if "positions" not in keys:
-                    raise _fail(path, f"has no 'positions' array; keys: {', '.join(sorted(keys)) or 'none'}")
-                raw = archive["positions"]
-                stated_rate = archive["rate"] if "rate" in keys else None
-                stated_unit = archive["unit"] if "unit" in keys else None
-                marker = archive["marker"] if "marker" in keys else None
-        except RecordingError:
-            raise
-        except Exception as exc:  # zipfile.BadZipFile, pickled members, EOFError, ...
-            raise _fail(path, f"is not a readable .npz file ({type(exc).__name__}: {exc})") from exc
-
+    raw, stated_rate, stated_unit, marker = _npz_arrays(path)
     if raw.dtype.kind not in "fiu" or raw.ndim != 2 or raw.shape[1] != 3:
         raise _fail(path, f"'positions' must be a [T, 3] numeric array, got {raw.dtype} {list(raw.shape)}")
     if stated_rate is not None:
@@ -759,12 +817,11 @@ def read_npz(path: str | Path, rate: float | None = None, *, unit: str | None = 
     elif rate is None:
         raise _fail(path, "has no 'rate' key; pass rate= (Hz)")
     rate = _check_rate(f"{path}: rate", rate)
+    given = unit
     if stated_unit is not None:
         if stated_unit.dtype.kind not in "US" or np.size(stated_unit) != 1:
             raise _fail(path, "'unit' must be one string (m, cm or mm)")
         unit = str(np.asarray(stated_unit).reshape(-1)[0])
-        if isinstance(unit, bytes):  # pragma: no cover - numpy gives str for 'U'
-            unit = unit.decode()
     unit_name, scale = _unit_scale(f"{path}: unit", unit, "m")
     marker_name = ""
     if marker is not None and marker.dtype.kind == "U" and np.size(marker) == 1:
@@ -773,7 +830,53 @@ def read_npz(path: str | Path, rate: float | None = None, *, unit: str | None = 
         metres = raw.astype(np.float64) * scale
     _check_magnitude(path, metres, lambda r, a: f"{path}: positions[{r}, {a}]")
     metres[~np.isfinite(metres).all(axis=1)] = np.nan
-    return _make(path, metres, rate, marker_name, format="npz", unit=unit_name)
+    return _make(path, metres, rate, marker_name, format="npz", unit=unit_name,
+                 unit_from=_unit_from(stated_unit is not None, given))
+
+
+# --------------------------------------------------------------------------- scale
+
+
+def extent(positions: np.ndarray) -> float:
+    """Metres a trajectory spans along its main direction (the first principal axis of its
+    seen samples): the 1st to 99th percentile of the projections, so that a few corrupt
+    samples do not count; NaN with fewer than two seen samples."""
+    seen = positions[np.isfinite(positions).all(axis=1)]
+    if len(seen) < 2:
+        return math.nan
+    centred = seen - seen.mean(axis=0)
+    _, _, axes = np.linalg.svd(centred, full_matrices=False)
+    low, high = np.percentile(centred @ axes[0], [1, 99])
+    return float(high - low)
+
+
+_FORMAT_NAMES = {"vicon": "Vicon CSV", "objects": "Objects CSV", "c3d": "C3D", "plain": "plain CSV", "npz": "NPZ"}
+
+
+def check_scale(trajectory: Trajectory) -> Trajectory:
+    """``trajectory``, or a one-line RecordingError if its extent (:func:`extent`) is outside
+    :data:`PLAUSIBLE_EXTENT_M`: the unit is wrong (an NPZ in mm read as metres, a plain CSV in
+    metres read as mm) or the marker does not move. The message names the ``unit=`` that fits."""
+    span = extent(trajectory.positions)
+    low, high = PLAUSIBLE_EXTENT_M
+    if not math.isfinite(span) or low <= span <= high:
+        return trajectory
+    unit, origin = trajectory.extra.get("unit", "m"), trajectory.extra.get("unit_from")
+    fmt = _FORMAT_NAMES.get(trajectory.extra.get("format"), "recording")
+    read = {"file": "as the file states", "unit=": "as unit= says"}.get(origin, f"the file states none: the {fmt} default")
+    raw = span / UNITS.get(unit, 1.0)
+    order = ("mm", "cm", "m") if span > high else ("m", "cm", "mm")
+    fits = [u for u in order if u != unit and low <= raw * UNITS[u] <= high]
+    if origin == "file":
+        hint = "is it the right marker (marker=)? unit= does not override a unit the file states"
+    elif fits:
+        hint = f"if the positions are in {fits[0]}, pass unit={fits[0]}"
+    else:
+        hint = "pass the unit of the positions (unit=mm, cm or m), or check that the marker moves"
+    shown = f"{span:.3g} m" if span >= 0.1 else f"{span * 1000:.3g} mm"
+    size = f"over {high:g} m" if span > high else f"under {low * 1000:g} mm"
+    where = trajectory.source + (f":{trajectory.marker}" if trajectory.marker else "")
+    raise _fail(where, f"the movement spans {shown} ({size}) along its main direction in {unit} ({read}); {hint}")
 
 
 # --------------------------------------------------------------------------- dispatch
@@ -811,10 +914,10 @@ def _csv_kind(path) -> str:
 def _kind(path) -> str:
     p = Path(path)
     suffix = p.suffix.lower()
-    if suffix not in SUPPORTED_SUFFIXES:
-        raise _fail(path, f"unsupported file type {suffix or '(no extension)'!r}; expected {', '.join(SUPPORTED_SUFFIXES)}")
     if p.is_dir():
         raise _fail(path, "is a folder, not a recording (use read_folder)")
+    if suffix not in SUPPORTED_SUFFIXES:
+        raise _fail(path, f"unsupported file type {suffix or '(no extension)'!r}; expected {', '.join(SUPPORTED_SUFFIXES)}")
     if not p.exists():
         raise _fail(path, "no such file")
     if suffix == ".csv":
