@@ -29,12 +29,12 @@ from typing import Any, TextIO
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from phase_rl.conf import CONF_DIR
 from phase_rl.errors import PhaseRLError, run_command
 
 HELP_FLAGS = ("-h", "--help")
 #: The package's Hydra config directory (phase_rl/conf, shipped inside the wheel); phase_rl.config
 #: re-exports it with the schemas.
-CONF_DIR = str(Path(__file__).resolve().parent / "conf")
 REQUIRED = "???"  # OmegaConf's mark of a value that must be given
 _KEY_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*$")
 

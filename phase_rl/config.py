@@ -8,12 +8,13 @@ the key, before any work starts.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from enum import StrEnum
 from pathlib import Path
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
-from phase_rl.cli import CONF_DIR
+from phase_rl.conf import CONF_DIR  # (the package's Hydra config directory, re-exported)
 from phase_rl.data.config import DataConfig
 from phase_rl.envs.config import KuramotoEnvConfig
 from phase_rl.errors import PhaseRLError
@@ -22,12 +23,24 @@ from phase_rl.trainers.config import TrainerConfig
 from phase_rl.transforms.config import TransformsConfig
 
 
+class Stage(StrEnum):
+    """The stages a run can list (``phase_rl.train.STAGES`` runs each)."""
+
+    estimator = "estimator"
+    estimator_eval = "estimator_eval"
+    dqn = "dqn"
+    dqn_eval = "dqn_eval"
+    closed_loop = "closed_loop"
+    gap_eval = "gap_eval"
+    error_budget = "error_budget"
+
+
 @dataclass
 class Config:
     """One run: which stages to run, on which data, with which model, env and trainers."""
 
     name: str = "default"
-    stages: list[str] = field(default_factory=lambda: ["estimator_eval", "dqn_eval", "closed_loop"])
+    stages: list[Stage] = field(default_factory=lambda: [Stage.estimator_eval, Stage.dqn_eval, Stage.closed_loop])
     seed: int = 0
     device: str = "cpu"
     threads: int = 1  # torch intra-op threads
@@ -41,9 +54,6 @@ class Config:
 
 
 ConfigStore.instance().store(name="base_config", node=Config)
-
-# CONF_DIR, the package's Hydra config directory, is defined in phase_rl.cli (no torch there),
-# where `python -m phase_rl.train` reads it before the schemas load; it is re-exported here.
 
 
 def group_option(group: str, option: str, key: str) -> DictConfig:
