@@ -3,8 +3,44 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from enum import StrEnum
 
 from phase_rl.errors import PhaseRLError
+
+
+class Logger(StrEnum):
+    """A TorchRL logger (torchrl.record.loggers.get_logger)."""
+
+    csv = "csv"
+    tensorboard = "tensorboard"
+
+
+class EstimatorBaseline(StrEnum):
+    """The classical online estimators (phase_rl.signal.baselines.BASELINES)."""
+
+    phase_portrait = "phase_portrait"
+    echt = "echt"
+    afo = "afo"
+
+
+class ControlBaseline(StrEnum):
+    """The baseline agents (phase_rl.trainers.controllers)."""
+
+    no_agent = "no_agent"
+    fixed = "fixed"
+    kuramoto = "kuramoto"
+    phase_locking = "phase_locking"
+
+
+class DQNLossFunction(StrEnum):
+    l2 = "l2"
+    l1 = "l1"
+    smooth_l1 = "smooth_l1"
+
+
+class TargetUpdate(StrEnum):
+    soft = "soft"
+    hard = "hard"
 
 
 @dataclass
@@ -45,7 +81,7 @@ class EvaluationConfig:
     buffer_samples: list[int] = field(default_factory=lambda: [10, 20, 50, 100, 200, 300])
     score_from_s: float = 3.0  # every estimator and every l is scored from the same sample
     score_edge_s: float = 1.0  # and not in the last second (Hilbert edge effects of the labels)
-    baselines: list[str] = field(default_factory=lambda: ["phase_portrait", "echt", "afo"])
+    baselines: list[EstimatorBaseline] = field(default_factory=lambda: list(EstimatorBaseline))
 
 
 @dataclass
@@ -69,9 +105,9 @@ class DQNConfig:
     lr: float = 1e-3
     max_grad_norm: float = 10.0
     gamma: float = 0.9  # per decision (control_period)
-    loss_function: str = "l2"  # DQNLoss: l2, l1, smooth_l1
+    loss_function: DQNLossFunction = DQNLossFunction.l2  # DQNLoss's
     double_dqn: bool = True
-    target_update: str = "soft"  # "soft" or "hard"
+    target_update: TargetUpdate = TargetUpdate.soft
     tau: float = 0.005
     hard_update_interval: int = 1000  # gradient steps
     eps_init: float = 1.0
@@ -79,7 +115,7 @@ class DQNConfig:
     annealing_frames: int = 1_000_000
     hidden_sizes: list[int] = field(default_factory=lambda: [128, 64])
     init_random_frames: int = 32_000
-    logger: str = "csv"  # a torchrl logger: csv, tensorboard ("" : none)
+    logger: Logger | None = Logger.csv  # null: none
     log_every: int = 10  # collections
     # validation: greedy rollouts on seeds other than trainer.dqn_eval.seed; the best agent is kept
     eval_every_frames: int = 288_000  # 0: no validation, the last agent is saved
@@ -108,7 +144,7 @@ class DQNEvalConfig:
     trials: int = 5
     duration_s: float = 30.0
     seed: int = 1000
-    baselines: list[str] = field(default_factory=lambda: ["no_agent", "fixed", "kuramoto", "phase_locking"])
+    baselines: list[ControlBaseline] = field(default_factory=lambda: list(ControlBaseline))
     phase_locking_gain: float = 2.0  # K, rad/s per rad of arg q
     phase_locking_tau_s: float = 0.5  # time constant of the mean-field frequency estimate
     figure: bool = True
