@@ -57,16 +57,12 @@ def test_unknown_stage_is_refused_before_work(tmp_path):
 @pytest.mark.parametrize("override, key", [("model.features.scale=bogus", "model.features.scale"),
                                            ("model.features.handover_s=0", "model.features.handover_s"),
                                            ("trainer.supervised.loss=l1", "trainer.supervised.loss"),
-                                           ("trainer.supervised.stream_start_share=1.5",
-                                            "trainer.supervised.stream_start_share"),
-                                           ("trainer.supervised.burn_in=-5", "trainer.supervised.burn_in"),
-                                           ("trainer.supervised.burn_in_share=1.5", "trainer.supervised.burn_in_share"),
                                            ("trainer.supervised.init_checkpoint=missing.pt",
                                             "trainer.supervised.init_checkpoint"),
                                            ("trainer.supervised.init_checkpoint=shipped model.hidden_size=64",
                                             "trainer.supervised.init_checkpoint"),
-                                           ("transforms.agent_phase=knwon", "transforms.agent_phase"),
-                                           ("transforms.phase_noise=-0.1", "transforms.phase_noise"),
+                                           ("transforms.backend=compiled", "transforms.backend"),
+                                           ("transforms.motion.noise_unit=inch", "transforms.motion.noise_unit"),
                                            ("trainer.dqn.phase_noise=-0.1", "trainer.dqn.phase_noise")])
 def test_bad_config_value_is_refused_before_anything_is_written(tmp_path, override, key):
     result = run("phase_rl.train", "+experiment=ci_smoke", *override.split(), f"hydra.run.dir={tmp_path}")

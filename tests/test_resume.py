@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import composed
+from helpers import composed
 
 from phase_rl.errors import CheckpointError
 from phase_rl.train import run_stages
