@@ -29,12 +29,12 @@ log = logging.getLogger("phase_rl")
 
 STAGES = {
     "estimator": "phase_rl.trainers.supervised:train_estimator",
-    "estimator_eval": "phase_rl.trainers.evaluation:evaluate_estimator",
+    "estimator_eval": "phase_rl.evaluation.estimator_eval:evaluate_estimator",
     "dqn": "phase_rl.trainers.dqn:train_dqn",
-    "dqn_eval": "phase_rl.trainers.dqn_eval:evaluate_agents",
-    "closed_loop": "phase_rl.trainers.closed_loop:run_closed_loop",
-    "gap_eval": "phase_rl.trainers.gaps:evaluate_gaps",
-    "error_budget": "phase_rl.trainers.error_budget:evaluate_error_budget",
+    "dqn_eval": "phase_rl.evaluation.dqn_eval:evaluate_agents",
+    "closed_loop": "phase_rl.evaluation.closed_loop:run_closed_loop",
+    "gap_eval": "phase_rl.evaluation.gaps:evaluate_gaps",
+    "error_budget": "phase_rl.evaluation.error_budget:evaluate_error_budget",
 }
 
 

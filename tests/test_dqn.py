@@ -24,7 +24,7 @@ from phase_rl.modules.qnet import (
 from phase_rl.run import Run
 from phase_rl.signal.circular import order_parameter
 from phase_rl.train import run_stages
-from phase_rl.trainers.controllers import (
+from phase_rl.evaluation.controllers import (
     ConstantAction,
     PhaseLockingController,
     baseline_env_config,
@@ -36,7 +36,7 @@ from phase_rl.trainers.dqn import (
     train_dqn,
     worker_seeds,
 )
-from phase_rl.trainers.dqn_eval import group_env_config, rollout, time_averaged_r
+from phase_rl.evaluation.dqn_eval import group_env_config, rollout, time_averaged_r
 
 torch.set_num_threads(1)
 
@@ -314,7 +314,7 @@ def test_closed_loop_chains_keep_the_runs_transforms_overrides():
     l = 20: the chain files set only the chain, the run's other transforms keys stay."""
     from types import SimpleNamespace
 
-    from phase_rl.trainers.closed_loop import with_transforms
+    from phase_rl.evaluation.closed_loop import with_transforms
 
     cfg = composed("+experiment=closed_loop", "transforms.calibration_samples=20", "transforms.backend=compile")
     run = SimpleNamespace(artifacts={})
@@ -332,7 +332,7 @@ def test_closed_loop_chains_keep_the_runs_transforms_overrides():
     ("estimated_phase_known_agent", ("true_phase", "estimated_phase_known_agent")),
 ])
 def test_the_closed_loop_estimates_with_the_runs_own_chain(chain, arms):
-    from phase_rl.trainers.closed_loop import loop_arms
+    from phase_rl.evaluation.closed_loop import loop_arms
 
     cfg = composed("+experiment=closed_loop", *([f"transforms={chain}"] if chain else []))
     assert tuple(loop_arms(cfg).values()) == arms and tuple(loop_arms(cfg)) == ("true_phase", "estimated_phase")
@@ -342,7 +342,7 @@ def test_estimated_chains_hold_the_agent_until_observed():
     from types import SimpleNamespace
 
     from phase_rl.factories import build_chain
-    from phase_rl.trainers.closed_loop import with_transforms
+    from phase_rl.evaluation.closed_loop import with_transforms
     from phase_rl.transforms.hold import HoldUntilObserved
 
     cfg = composed("+experiment=closed_loop")
@@ -369,7 +369,7 @@ def test_holding_needs_a_zero_action():
     from types import SimpleNamespace
 
     from phase_rl.factories import build_chain
-    from phase_rl.trainers.closed_loop import with_transforms
+    from phase_rl.evaluation.closed_loop import with_transforms
 
     cfg = composed("+experiment=closed_loop", "env.actions=[-0.5,0.5]")
     with pytest.raises(PhaseRLError, match=r"env\.actions: holding the frequency needs a Δω = 0 action"):
@@ -381,7 +381,7 @@ def test_paired_difference_sees_a_small_cost_that_the_trial_spread_hides():
     t-test cannot tell, the paired interval holds the cost and excludes 0."""
     import scipy.stats
 
-    from phase_rl.trainers.closed_loop import closed_loop_table, paired_difference
+    from phase_rl.evaluation.closed_loop import closed_loop_table, paired_difference
 
     generator = torch.Generator().manual_seed(0)
     r_true = 0.6 + 0.1 * torch.randn(20, generator=generator, dtype=torch.float64)

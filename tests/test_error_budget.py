@@ -7,7 +7,7 @@ import pytest
 from helpers import composed
 
 from phase_rl.run import Run
-from phase_rl.trainers.error_budget import NUISANCES, evaluate_error_budget
+from phase_rl.evaluation.error_budget import NUISANCES, evaluate_error_budget
 
 
 @pytest.mark.slow

@@ -189,7 +189,7 @@ def test_the_noise_streams_of_an_env_are_its_own_and_reproducible():
     from helpers import composed
 
     from phase_rl.factories import build_chain
-    from phase_rl.trainers.closed_loop import with_transforms
+    from phase_rl.evaluation.closed_loop import with_transforms
     from phase_rl.transforms.phase_noise import PhaseNoise
 
     cfg = composed("+experiment=closed_loop")

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from phase_rl.run import Run
 from phase_rl.serving.online import OnlinePhaseEstimator
-from phase_rl.trainers.gaps import evaluate_gaps, span_error
+from phase_rl.evaluation.gaps import evaluate_gaps, span_error
 
 ESTIMATOR = OnlinePhaseEstimator.from_checkpoint(calibration_samples=100)
 POSITIONS = oscillation(seconds=10.0)

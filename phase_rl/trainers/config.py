@@ -24,7 +24,7 @@ class EstimatorBaseline(StrEnum):
 
 
 class ControlBaseline(StrEnum):
-    """The baseline agents (phase_rl.trainers.controllers)."""
+    """The baseline agents (phase_rl.evaluation.controllers)."""
 
     no_agent = "no_agent"
     fixed = "fixed"
@@ -152,7 +152,7 @@ class DQNEvalConfig:
 
 @dataclass
 class GapEvalConfig:
-    """Planted marker gaps in the test trajectories (stage ``gap_eval``, phase_rl/trainers/gaps.py)."""
+    """Planted marker gaps in the test trajectories (stage ``gap_eval``, phase_rl/evaluation/gaps.py)."""
 
     gap_s: list[float] = field(default_factory=lambda: [0.05, 0.1, 0.2, 0.5, 1.0, 2.0])
     calibration_samples: int = 200  # the buffer of ``estimate``'s default

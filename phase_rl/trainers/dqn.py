@@ -100,7 +100,7 @@ def decision_transitions(batch: TensorDictBase, samples_per_decision: int) -> Te
 
 def validate(env, actor, duration_s: float, seed: int) -> float:
     """⟨r⟩ of the greedy actor over ``env``'s batch, from a reset seeded ``seed`` (validation seeds)."""
-    from phase_rl.trainers.dqn_eval import rollout, time_averaged_r
+    from phase_rl.evaluation.dqn_eval import rollout, time_averaged_r
 
     return time_averaged_r(rollout(env, actor, duration_s, seed)).mean().item()
 

@@ -22,7 +22,7 @@ from phase_rl.factories import make_env
 from phase_rl.modules.qnet import load_agent
 from phase_rl.run import Run
 from phase_rl.signal.circular import circular_error, set_summary
-from phase_rl.trainers.dqn_eval import (
+from phase_rl.evaluation.dqn_eval import (
     checkpoint_for,
     group_env_config,
     rollout,

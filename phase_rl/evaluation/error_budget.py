@@ -28,7 +28,7 @@ from phase_rl.modules.lstm import TrainedEstimator
 from phase_rl.run import Run
 from phase_rl.serving.step import calibrate, stream_phases
 from phase_rl.signal.circular import circular_error
-from phase_rl.trainers.evaluation import checkpoint_to_evaluate, score
+from phase_rl.evaluation.estimator_eval import checkpoint_to_evaluate, score
 
 log = logging.getLogger("phase_rl")
 

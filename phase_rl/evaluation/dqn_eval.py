@@ -25,7 +25,7 @@ from phase_rl.errors import PhaseRLError
 from phase_rl.modules.qnet import load_agent, shipped_checkpoint
 from phase_rl.run import Run
 from phase_rl.signal.circular import order_parameter, set_summary, wrap
-from phase_rl.trainers.controllers import baseline_env_config, baseline_policy
+from phase_rl.evaluation.controllers import baseline_env_config, baseline_policy
 
 log = logging.getLogger("phase_rl")
 

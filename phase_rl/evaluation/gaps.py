@@ -25,7 +25,7 @@ from phase_rl.modules.lstm import TrainedEstimator
 from phase_rl.run import Run
 from phase_rl.serving.step import estimate_offline
 from phase_rl.signal.circular import circular_error
-from phase_rl.trainers.evaluation import checkpoint_to_evaluate
+from phase_rl.evaluation.estimator_eval import checkpoint_to_evaluate
 
 log = logging.getLogger("phase_rl")
 
