@@ -32,6 +32,25 @@ class ControlBaseline(StrEnum):
     phase_locking = "phase_locking"
 
 
+class PhaseLoss(StrEnum):
+    """The estimator's loss on (sin, cos): ``mse`` (the paper's) or ``chord`` (their distance: L1 on the circle)."""
+
+    mse = "mse"
+    chord = "chord"
+
+
+class LrSchedule(StrEnum):
+    constant = "constant"  # the paper's
+    cosine = "cosine"  # annealed to 0 over the run
+
+
+class TrainingCalibration(StrEnum):
+    """How training trajectories are calibrated: on the whole trajectory, or also on random first-l buffers."""
+
+    trajectory = "trajectory"
+    mixed = "mixed"
+
+
 class DQNLossFunction(StrEnum):
     l2 = "l2"
     l1 = "l1"
@@ -48,29 +67,23 @@ class SupervisedConfig:
     """Supervised training of the estimator: a loss on (sin, cos), Adam (paper: MSE, 10 epochs, batch 32)."""
 
     epochs: int = 10
-    loss: str = "mse"  # on (sin, cos): "mse" (paper) or "chord" (their distance: L1 on the circle)
+    loss: PhaseLoss = PhaseLoss.mse
     batch_size: int = 32
     lr: float = 1e-3
-    lr_schedule: str = "constant"  # "constant" (paper) or "cosine" (annealed to 0 over the run)
+    lr_schedule: LrSchedule = LrSchedule.constant
     weight_decay: float = 0.0
     windows_per_epoch: int | None = None  # None: every window of the training set once
     sequence_length: int = 100  # streaming mode: samples per training sequence (zero initial state)
     validation_windows: int = 8192
-    calibration: str = "trajectory"  # "trajectory" or "mixed" (also random first-l buffers)
+    calibration: TrainingCalibration = TrainingCalibration.trajectory
     buffer_samples: list[int] = field(default_factory=lambda: [10, 20, 50, 100, 200, 300])
-    logger: str = "csv"  # a torchrl logger: csv, tensorboard
+    logger: Logger = Logger.csv
     log_every: int = 200
     save_every: int = 500  # optimiser steps between training states (also one at each epoch end); 0: never
     checkpoint: str | None = None  # where to also copy the best checkpoint (e.g. the shipped one)
     # fine-tuning: start from this estimator checkpoint ("shipped": the package's) instead of
     # random weights, keeping its normaliser; its model config must be the run's
     init_checkpoint: str | None = None
-
-    def __post_init__(self) -> None:
-        if self.loss not in ("mse", "chord"):
-            raise PhaseRLError(f"trainer.supervised.loss: must be 'mse' or 'chord', got {self.loss!r}")
-        if self.calibration not in ("trajectory", "mixed"):
-            raise PhaseRLError(f"trainer.supervised.calibration: must be 'trajectory' or 'mixed', got {self.calibration!r}")
 
 
 @dataclass
