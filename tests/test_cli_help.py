@@ -1,10 +1,8 @@
 """A user's first hour with the commands: --help, and mistakes refused in one line before any work.
 
-The in-process tests are fast (no torch for the argument errors). The subprocess tests time an
-argument error as a user meets it, interpreter start included: at most 1 s for estimate, export,
-stream and report; 1.5 s for the checks train makes before it imports torch. (train's errors
-that need the config schema, an unknown key or a wrong type, wait for torch: phase_rl.config
-imports it through phase_rl.envs and phase_rl.signal; they are tested for their one line only.)
+The in-process tests are fast (no torch for the argument errors). The subprocess tests (slow
+tier) run an argument error as a user meets it: one line, exit 2, nothing left behind; how long
+it takes, interpreter start included, is measured in tests/benchmarks/test_cli_latency.py.
 """
 
 from __future__ import annotations
@@ -13,7 +11,6 @@ import dataclasses
 import json
 import subprocess
 import sys
-import time
 import typing
 from pathlib import Path
 
@@ -27,8 +24,6 @@ from phase_rl.errors import PhaseRLError
 SAMPLES = Path(__file__).resolve().parent / "data"
 NEXUS = SAMPLES / "vicon_nexus_trajectories.csv"
 COMMANDS = {"estimate": estimate, "stream": stream, "export": export, "report": report}
-LATENCY_S = 1.0
-TRAIN_LATENCY_S = 1.5
 
 
 def leaf_keys(schema: type, prefix: str = "") -> list[str]:
@@ -50,15 +45,8 @@ def one_error_line(err: str) -> str:
 
 
 def run(*args, cwd=None, timeout=120):
-    started = time.perf_counter()
-    result = subprocess.run([sys.executable, "-m", *args], check=False, capture_output=True, text=True, cwd=cwd, timeout=timeout)
-    return result, time.perf_counter() - started
-
-
-def fastest(*args, cwd=None, tries=2):
-    """The result and the shortest wall time of ``tries`` runs (the machine may be busy)."""
-    runs = [run(*args, cwd=cwd) for _ in range(tries)]
-    return runs[0][0], min(seconds for _, seconds in runs)
+    return subprocess.run([sys.executable, "-m", *args], check=False, capture_output=True, text=True, cwd=cwd,
+                          timeout=timeout)
 
 
 # --------------------------------------------------------------------------- --help
@@ -263,6 +251,7 @@ def test_train_overrides_that_are_fine_pass():
 # --------------------------------------------------------------------------- as a user runs them
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "command, argv, words",
     [
@@ -278,15 +267,15 @@ def test_train_overrides_that_are_fine_pass():
         ("report", ["{tmp}", "metrcs=a"], "metrcs"),
     ],
 )
-def test_argument_error_in_one_second(tmp_path, command, argv, words):
+def test_argument_error_as_a_user_meets_it(tmp_path, command, argv, words):
     (tmp_path / "keep").write_text("")
-    result, seconds = fastest(f"phase_rl.{command}", *[a.format(tmp=tmp_path) for a in argv], cwd=tmp_path)
+    result = run(f"phase_rl.{command}", *[a.format(tmp=tmp_path) for a in argv], cwd=tmp_path)
     assert result.returncode == 2
     assert words in one_error_line(result.stderr) and result.stdout == ""
     assert [p.name for p in tmp_path.iterdir()] == ["keep"]
-    assert seconds <= LATENCY_S, f"{command} {argv}: {seconds:.2f} s"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "overrides, words",
     [
@@ -295,12 +284,11 @@ def test_argument_error_in_one_second(tmp_path, command, argv, words):
         (["model.hidden_size=["], "model.hidden_size=["),
     ],
 )
-def test_train_error_before_torch_in_one_and_a_half_seconds(tmp_path, overrides, words):
+def test_train_error_before_the_work(tmp_path, overrides, words):
     run_dir = tmp_path / "run"
-    result, seconds = fastest("phase_rl.train", *overrides, f"hydra.run.dir={run_dir}", cwd=tmp_path)
+    result = run("phase_rl.train", *overrides, f"hydra.run.dir={run_dir}", cwd=tmp_path)
     assert result.returncode == 2 and words in one_error_line(result.stderr)
     assert not run_dir.exists() and list(tmp_path.iterdir()) == []
-    assert seconds <= TRAIN_LATENCY_S, f"train {overrides}: {seconds:.2f} s"
 
 
 @pytest.mark.slow
@@ -314,7 +302,7 @@ def test_train_error_before_torch_in_one_and_a_half_seconds(tmp_path, overrides,
 )
 def test_train_compose_error_is_one_line_and_leaves_no_run_directory(tmp_path, overrides, words):
     run_dir = tmp_path / "run"
-    result, _ = run("phase_rl.train", *overrides, f"hydra.run.dir={run_dir}", cwd=tmp_path, timeout=300)
+    result = run("phase_rl.train", *overrides, f"hydra.run.dir={run_dir}", cwd=tmp_path, timeout=300)
     assert result.returncode == 2 and words in one_error_line(result.stderr)
     assert not run_dir.exists() and list(tmp_path.iterdir()) == []
 
