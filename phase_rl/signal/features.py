@@ -468,6 +468,20 @@ def feature_step(
     with a valid predecessor, so a velocity exists) and the new state.
     """
     seen = torch.isfinite(position).all(-1)
+    velocity, valid, new_state = _advanced(state, position, seen, rate)
+    if config.scale == "none":
+        features = torch.cat([position, velocity], -1)
+    else:
+        features = _adaptive_features(state, new_state, position, velocity, seen, valid, rate, config)
+    features = features.masked_fill(~valid.unsqueeze(-1), float("nan"))
+    return features, valid, new_state
+
+
+def _advanced(state: FeatureState, position: torch.Tensor, seen: torch.Tensor,
+              rate: float) -> tuple[torch.Tensor, torch.Tensor, FeatureState]:
+    """The velocity ``[..., 3]`` from the last valid sample (over the samples since), whether it
+    exists (``valid [...]``), and the new state: last position and gap advanced, the running
+    statistics those of ``state`` (the adaptive scaling then replaces them)."""
     has_previous = state.gap > 0
     steps = state.gap.clamp(min=1).to(position.dtype).unsqueeze(-1)
     velocity = (position - state.last_position) * (rate / steps)
@@ -492,59 +506,87 @@ def feature_step(
         since=state.since,
         harmonic=state.harmonic,
     )
-    if config.scale == "none":
-        features = torch.cat([position, velocity], -1)
-    else:
-        evidence = state.evidence + seen.to(position.dtype)
-        exponential = 1.0 - math.exp(-1.0 / (config.time_constant_s * rate))
-        alpha = evidence.reciprocal().clamp(min=exponential)
-        # the second stage averages the first with linearly growing weights (2 / evidence) while
-        # evidence is short, so the early, poor first-stage centres fade quickly
-        alpha2 = (2 * evidence.reciprocal()).clamp(min=exponential, max=1.0)
-        seen_w = (alpha * seen.to(position.dtype)).unsqueeze(-1)
-        valid_w = alpha * valid.to(position.dtype)
-        safe = torch.where(seen.unsqueeze(-1), position, state.centre)
-        safe_velocity = velocity.masked_fill(torch.isnan(velocity), 0.0)
-        centre = state.centre + seen_w * (safe - state.centre)
-        centre2 = state.centre2 + (alpha2 * seen.to(position.dtype)).unsqueeze(-1) * (centre - state.centre2)
-        new_state.centre, new_state.centre2, new_state.evidence = centre, centre2, evidence
-        if _in_handover(state, rate, config):  # the whole-cycle centre only serves the hand-over
-            for name, value in _whole_cycle(state, safe, seen, rate, config).items():
-                setattr(new_state, name, value)
-        running = running_centre(new_state, rate, config)
-        offset = safe - running
-        # the features' position only: the running statistics keep their centre
-        fitting = _fitting(state, rate, config)
-        feature_offset = offset
-        if fitting:
-            new_state.harmonic = _harmonic_sums(state, safe, seen)
-            weight_fit, centre_fit, omega2_fit = harmonic_fit(new_state, running, rate, config)
-            feature_offset = offset - weight_fit * (centre_fit - running)
-        mean_square = state.mean_square + seen_w[..., 0] * ((offset**2).sum(-1) - state.mean_square)
-        velocity_square = state.velocity_square + valid_w * ((safe_velocity**2).sum(-1) - state.velocity_square)
-        new_state.mean_square, new_state.velocity_square = mean_square, velocity_square
-        if config.running_axis:
-            outer = offset.unsqueeze(-1) * offset.unsqueeze(-2)
-            covariance = state.covariance + seen_w.unsqueeze(-1) * (outer - state.covariance)
-            axis = (covariance @ state.axis.unsqueeze(-1)).squeeze(-1)
-            axis = orient_running_axis(axis / axis.norm(dim=-1, keepdim=True), state.frame)
-            new_state.covariance, new_state.axis = covariance, axis
-            to_running = rotation_onto_x(axis)
-            feature_offset = (to_running @ feature_offset.unsqueeze(-1)).squeeze(-1)
-            velocity = (to_running @ velocity.unsqueeze(-1)).squeeze(-1)
-        amplitude = torch.sqrt(2 * mean_square).unsqueeze(-1)
-        if config.half_cycle_centre:
-            weight_half, _, amplitude_half = half_cycle(new_state, rate)
-            amplitude = amplitude + weight_half * (amplitude_half - amplitude)
-        if fitting:  # the fitted oscillation's amplitude, from the position and velocity along the axis
-            along, speed = feature_offset[..., :1], velocity[..., :1]
-            amplitude_fit = torch.sqrt(along * along + speed * speed / omega2_fit.clamp(min=1e-6))
-            amplitude = torch.where((weight_fit > 0) & (omega2_fit > 0),
-                                    amplitude + weight_fit * (amplitude_fit - amplitude), amplitude)
-        velocity_amplitude = torch.sqrt(2 * velocity_square).unsqueeze(-1)
-        features = torch.cat([feature_offset / amplitude, velocity / velocity_amplitude], -1)
-    features = features.masked_fill(~valid.unsqueeze(-1), float("nan"))
-    return features, valid, new_state
+    return velocity, valid, new_state
+
+
+def _adaptive_features(state: FeatureState, new_state: FeatureState, position: torch.Tensor, velocity: torch.Tensor,
+                       seen: torch.Tensor, valid: torch.Tensor, rate: float, config: FeatureConfig) -> torch.Tensor:
+    """The ``"adaptive"`` features ``[..., 6]`` of ``position`` and ``velocity`` (see the module
+    docstring), the running statistics of ``state`` updated into ``new_state`` in place."""
+    evidence, alpha, alpha2 = _averaging_weights(state.evidence, seen, position.dtype, rate, config)
+    seen_w = (alpha * seen.to(position.dtype)).unsqueeze(-1)
+    valid_w = alpha * valid.to(position.dtype)
+    safe = torch.where(seen.unsqueeze(-1), position, state.centre)
+    safe_velocity = velocity.masked_fill(torch.isnan(velocity), 0.0)
+    centre = state.centre + seen_w * (safe - state.centre)
+    centre2 = state.centre2 + (alpha2 * seen.to(position.dtype)).unsqueeze(-1) * (centre - state.centre2)
+    new_state.centre, new_state.centre2, new_state.evidence = centre, centre2, evidence
+    if _in_handover(state, rate, config):  # the whole-cycle centre only serves the hand-over
+        for name, value in _whole_cycle(state, safe, seen, rate, config).items():
+            setattr(new_state, name, value)
+    running = running_centre(new_state, rate, config)
+    offset = safe - running
+    # the features' position only: the running statistics keep their centre
+    feature_offset, fit = offset, None
+    if _fitting(state, rate, config):
+        new_state.harmonic = _harmonic_sums(state, safe, seen)
+        fit = harmonic_fit(new_state, running, rate, config)
+        weight_fit, centre_fit, _ = fit
+        feature_offset = offset - weight_fit * (centre_fit - running)
+    mean_square = state.mean_square + seen_w[..., 0] * ((offset**2).sum(-1) - state.mean_square)
+    velocity_square = state.velocity_square + valid_w * ((safe_velocity**2).sum(-1) - state.velocity_square)
+    new_state.mean_square, new_state.velocity_square = mean_square, velocity_square
+    if config.running_axis:
+        feature_offset, velocity = _in_running_frame(state, new_state, offset, seen_w, feature_offset, velocity)
+    amplitude = _position_amplitude(new_state, mean_square, feature_offset, velocity, fit, rate, config)
+    velocity_amplitude = torch.sqrt(2 * velocity_square).unsqueeze(-1)
+    return torch.cat([feature_offset / amplitude, velocity / velocity_amplitude], -1)
+
+
+def _averaging_weights(evidence: torch.Tensor, seen: torch.Tensor, dtype: torch.dtype, rate: float,
+                       config: FeatureConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(evidence after this sample, the running statistics' weight of it, the centre's second
+    stage's): ``max(alpha, 1 / evidence)`` and ``min(max(alpha, 2 / evidence), 1)``, ``alpha``
+    the exponential average's of time constant ``time_constant_s``; ``[...]`` each."""
+    evidence = evidence + seen.to(dtype)
+    exponential = 1.0 - math.exp(-1.0 / (config.time_constant_s * rate))
+    alpha = evidence.reciprocal().clamp(min=exponential)
+    # the second stage averages the first with linearly growing weights (2 / evidence) while
+    # evidence is short, so the early, poor first-stage centres fade quickly
+    alpha2 = (2 * evidence.reciprocal()).clamp(min=exponential, max=1.0)
+    return evidence, alpha, alpha2
+
+
+def _in_running_frame(state: FeatureState, new_state: FeatureState, offset: torch.Tensor, seen_w: torch.Tensor,
+                      feature_offset: torch.Tensor, velocity: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``feature_offset`` and ``velocity`` ``[..., 3]`` rotated into the running frame (the
+    running principal axis on +x), after updating the running covariance with ``offset`` (its
+    weight ``seen_w [..., 1]``) and the axis by one power-iteration step, into ``new_state``."""
+    outer = offset.unsqueeze(-1) * offset.unsqueeze(-2)
+    covariance = state.covariance + seen_w.unsqueeze(-1) * (outer - state.covariance)
+    axis = (covariance @ state.axis.unsqueeze(-1)).squeeze(-1)
+    axis = orient_running_axis(axis / axis.norm(dim=-1, keepdim=True), state.frame)
+    new_state.covariance, new_state.axis = covariance, axis
+    to_running = rotation_onto_x(axis)
+    return (to_running @ feature_offset.unsqueeze(-1)).squeeze(-1), (to_running @ velocity.unsqueeze(-1)).squeeze(-1)
+
+
+def _position_amplitude(new_state: FeatureState, mean_square: torch.Tensor, feature_offset: torch.Tensor,
+                        velocity: torch.Tensor, fit: tuple | None, rate: float, config: FeatureConfig) -> torch.Tensor:
+    """The amplitude ``[..., 1]`` the position is divided by: the running RMS one, giving way to
+    the half cycle's (``half_cycle_centre``) and to the fitted oscillation's (``fit``, the
+    :func:`harmonic_fit` if it is computed), from the position and velocity along the axis."""
+    amplitude = torch.sqrt(2 * mean_square).unsqueeze(-1)
+    if config.half_cycle_centre:
+        weight_half, _, amplitude_half = half_cycle(new_state, rate)
+        amplitude = amplitude + weight_half * (amplitude_half - amplitude)
+    if fit is not None:
+        weight_fit, _, omega2_fit = fit
+        along, speed = feature_offset[..., :1], velocity[..., :1]
+        amplitude_fit = torch.sqrt(along * along + speed * speed / omega2_fit.clamp(min=1e-6))
+        amplitude = torch.where((weight_fit > 0) & (omega2_fit > 0),
+                                amplitude + weight_fit * (amplitude_fit - amplitude), amplitude)
+    return amplitude
 
 
 def features_offline(
