@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from phase_rl.signal.features import FeatureConfig
+from phase_rl.signal.config import FeatureConfig
 
 
 @dataclass

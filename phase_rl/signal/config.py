@@ -1,0 +1,57 @@
+"""The feature schema (``model.features``), without torch: the config schemas load before it."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import StrEnum
+
+from phase_rl.errors import PhaseRLError
+
+
+class Scale(StrEnum):
+    """``none``: the paper's raw calibrated position and velocity; ``adaptive``: phase_rl's
+    running-frame, amplitude-normalised features (phase_rl.signal.features)."""
+
+    none = "none"
+    adaptive = "adaptive"
+
+
+SCALES = tuple(scale.value for scale in Scale)
+
+
+@dataclass
+class FeatureConfig:
+    """How positions become features (saved with every checkpoint). Defaults: the shipped
+    estimator's (phase_rl/checkpoints/estimator.pt, ``model=lstm``); the paper's are in
+    ``conf/model/paper.yaml``."""
+
+    scale: Scale = Scale.adaptive
+    time_constant_s: float = 3.0
+    running_axis: bool = True
+    prior_amplitude_m: float = 0.1
+    prior_frequency_hz: float = 0.7
+    # after a buffer shorter than this, the centre starts from the mean over the last whole cycle;
+    # None: the running mean from the start, as a checkpoint saved before it existed was trained
+    # (docs/decisions.md)
+    handover_s: float | None = 20.0
+    # after a buffer shorter than HALF_CYCLE_BUFFER_S, before the first whole cycle, once both turning
+    # points have been seen: the mean and RMS amplitude of the half cycle between them instead of
+    # the running ones (docs/decisions.md)
+    half_cycle_centre: bool = True
+    # after a buffer of at most MIN_EVIDENCE samples, until the second turning point: the features'
+    # position around the centre of a harmonic oscillation fitted to the samples since the start
+    # (docs/decisions.md)
+    harmonic_centre: bool = True
+
+    def __post_init__(self) -> None:
+        if self.scale not in SCALES:
+            raise PhaseRLError(f"model.features.scale: must be one of {SCALES}, got {self.scale!r}")
+        self.scale = Scale(self.scale).value  # a plain str, as checkpoints save it
+        if self.handover_s is not None and not self.handover_s > 0:
+            raise PhaseRLError(f"model.features.handover_s: must be > 0 s or null, got {self.handover_s!r}")
+        if self.half_cycle_centre and self.handover_s is None:
+            raise PhaseRLError("model.features.half_cycle_centre: needs handover_s (the turning points are "
+                               "timed with the whole-cycle centre), got handover_s=null")
+        if self.harmonic_centre and not self.half_cycle_centre:
+            raise PhaseRLError("model.features.harmonic_centre: needs half_cycle_centre (it ends at the second "
+                               "turning point), got half_cycle_centre=false")
