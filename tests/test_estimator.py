@@ -9,6 +9,7 @@ from phase_rl.data.windows import gather_windows, window_indices
 from phase_rl.errors import CheckpointError, PhaseRLError
 from phase_rl.modules.lstm import TrainedEstimator, sincos_to_phase
 from phase_rl.serving.online import OnlinePhaseEstimator
+from phase_rl.signal.config import FeatureConfig
 from phase_rl.serving.step import (
     calibrate,
     estimate_offline,
@@ -104,18 +105,21 @@ def test_checkpoint_round_trip_and_errors(tmp_path, make_oscillation):
 
 
 def test_checkpoint_from_before_the_hand_over_keeps_its_features(tmp_path, make_oscillation):
-    """A checkpoint saved before ``handover_s`` existed was trained on the running mean alone."""
-    estimator = untrained()
-    estimator.config.features.handover_s = 20.0
+    """A checkpoint saved before ``handover_s`` and the first-cycle options existed was trained
+    on the running mean alone: it loads with all three off."""
+    estimator = untrained()  # the schema's defaults: the shipped estimator's features
     path = tmp_path / "estimator.pt"
     estimator.save(path)
     payload = torch.load(path, weights_only=False)
-    features = {k: v for k, v in payload["config"]["features"].items() if k != "handover_s"}
+    first_cycle = ("handover_s", "half_cycle_centre", "harmonic_centre")
+    features = {k: v for k, v in payload["config"]["features"].items() if k not in first_cycle}
     torch.save({**payload, "config": {**payload["config"], "features": features}}, tmp_path / "old.pt")
     old = TrainedEstimator.load(tmp_path / "old.pt")
-    assert old.config.features.handover_s is None and TrainedEstimator.load(path).config.features.handover_s == 20.0
+    assert (old.config.features.handover_s, old.config.features.half_cycle_centre) == (None, False)
+    assert TrainedEstimator.load(path).config.features.handover_s == 20.0
     positions = torch.from_numpy(make_oscillation(seconds=6)[None])
-    without = untrained()  # handover_s: None by default
+    without = untrained()
+    without.config.features = FeatureConfig(handover_s=None, half_cycle_centre=False, harmonic_centre=False)
     torch.testing.assert_close(estimate_offline(old, positions, 3)[0], estimate_offline(without, positions, 3)[0], equal_nan=True)
     assert not torch.allclose(estimate_offline(old, positions, 3)[0], estimate_offline(estimator, positions, 3)[0], equal_nan=True)
 
