@@ -4,6 +4,7 @@ in a new task, and their state as TorchRL state (``state_dict`` round-trips it).
 import subprocess
 import sys
 
+import pytest
 import torch
 from helpers import untrained
 from tensordict import TensorDict
@@ -79,6 +80,7 @@ def test_a_state_dict_round_trip_mid_rollout_reproduces_the_rollout_bit_for_bit(
         assert torch.equal(replayed["next", key], expected["next", key]), key
 
 
+@pytest.mark.slow
 def test_importing_the_transforms_loads_no_env_data_or_cli_module():
     code = ("import sys; from phase_rl.transforms import CalibrationBuffer, MotionSynthesis, PhaseEstimator; "
             "print(' '.join(m for m in sys.modules if m.startswith('phase_rl')))")

@@ -15,6 +15,8 @@ from omegaconf.errors import ConfigKeyError, ValidationError
 import phase_rl.config  # noqa: F401
 from phase_rl.config import CONF_DIR
 
+pytestmark = pytest.mark.slow  # the commands as subprocesses
+
 SAMPLES = Path(__file__).resolve().parent / "data"  # copies of ../shared/samples
 NEXUS = SAMPLES / "vicon_nexus_trajectories.csv"
 

@@ -13,6 +13,13 @@ from tensordict import TensorDict
 
 from phase_rl.envs.kuramoto import build_adjacency
 from phase_rl.errors import CheckpointError, PhaseRLError
+from phase_rl.evaluation.controllers import (
+    ConstantAction,
+    PhaseLockingController,
+    baseline_env_config,
+    baseline_policy,
+)
+from phase_rl.evaluation.dqn_eval import group_env_config, rollout, time_averaged_r
 from phase_rl.factories import make_env
 from phase_rl.modules.qnet import (
     load_agent,
@@ -24,19 +31,12 @@ from phase_rl.modules.qnet import (
 from phase_rl.run import Run
 from phase_rl.signal.circular import order_parameter
 from phase_rl.train import run_stages
-from phase_rl.evaluation.controllers import (
-    ConstantAction,
-    PhaseLockingController,
-    baseline_env_config,
-    baseline_policy,
-)
 from phase_rl.trainers.dqn import (
     decision_transitions,
     make_collector,
     train_dqn,
     worker_seeds,
 )
-from phase_rl.evaluation.dqn_eval import group_env_config, rollout, time_averaged_r
 
 torch.set_num_threads(1)
 
@@ -156,6 +156,7 @@ def test_worker_env_constructor_is_picklable_and_seeded():
     assert torch.equal(fns[0]().reset()["phase"], first[0])  # deterministic
 
 
+@pytest.mark.slow
 def test_multi_process_collection_gives_whole_batches_and_syncs_the_policy():
     cfg = composed(*TINY, "trainer.dqn.num_envs=4", "trainer.dqn.frames_per_batch=400", "trainer.dqn.total_frames=800",
                    "trainer.dqn.init_random_frames=0", "trainer.dqn.num_collectors=2", "trainer.dqn.collector_threads=1")
@@ -181,6 +182,7 @@ def test_multi_process_collection_gives_whole_batches_and_syncs_the_policy():
         collector.shutdown()
 
 
+@pytest.mark.slow
 def test_multi_process_training_has_the_frames_and_updates_of_one_process(tmp_path):
     budget = ["trainer.dqn.eval_every_frames=0", "trainer.dqn.logger=null", "trainer.dqn.num_envs=4",
               "trainer.dqn.frames_per_batch=400", "trainer.dqn.total_frames=1200", "trainer.dqn.init_random_frames=400"]
@@ -341,8 +343,8 @@ def test_the_closed_loop_estimates_with_the_runs_own_chain(chain, arms):
 def test_estimated_chains_hold_the_agent_until_observed():
     from types import SimpleNamespace
 
-    from phase_rl.factories import build_chain
     from phase_rl.evaluation.closed_loop import with_transforms
+    from phase_rl.factories import build_chain
     from phase_rl.transforms.hold import HoldUntilObserved
 
     cfg = composed("+experiment=closed_loop")
@@ -368,8 +370,8 @@ def test_estimated_chains_read_the_agents_own_phase_as_configured(chain, key):
 def test_holding_needs_a_zero_action():
     from types import SimpleNamespace
 
-    from phase_rl.factories import build_chain
     from phase_rl.evaluation.closed_loop import with_transforms
+    from phase_rl.factories import build_chain
 
     cfg = composed("+experiment=closed_loop", "env.actions=[-0.5,0.5]")
     with pytest.raises(PhaseRLError, match=r"env\.actions: holding the frequency needs a Δω = 0 action"):

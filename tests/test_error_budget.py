@@ -3,11 +3,10 @@
 import json
 
 import pytest
-
 from helpers import composed
 
-from phase_rl.run import Run
 from phase_rl.evaluation.error_budget import NUISANCES, evaluate_error_budget
+from phase_rl.run import Run
 
 
 @pytest.mark.slow

@@ -70,7 +70,8 @@ def test_the_agent_holds_its_frequency_until_every_oscillator_is_estimated():
             torch.testing.assert_close(agent[:, 39], start + 2.0)  # decisions 0, 10, 20, 30
 
 
-@pytest.mark.parametrize("backend", ["torch", "compile", "onnxruntime"])
+@pytest.mark.parametrize("backend", ["torch", pytest.param("compile", marks=pytest.mark.slow),
+                                     pytest.param("onnxruntime", marks=pytest.mark.slow)])
 def test_phase_estimator_in_the_env_equals_the_offline_evaluation(backend):
     if backend == "onnxruntime":
         pytest.importorskip("onnxruntime")
@@ -87,7 +88,7 @@ def test_phase_estimator_in_the_env_equals_the_offline_evaluation(backend):
     assert (online[~valid] == 0).all()
 
 
-@pytest.mark.parametrize("backend", ["torch", "compile"])
+@pytest.mark.parametrize("backend", ["torch", pytest.param("compile", marks=pytest.mark.slow)])
 def test_partial_reset_resets_only_the_masked_env(backend):
     env = chain_env(2, untrained(), backend=backend)
     td = env.reset()
@@ -130,6 +131,7 @@ def test_a_known_agent_phase_replaces_only_the_agents_estimate_in_the_observatio
     assert not torch.allclose(known["next", "observation"][:, 20:], estimated["next", "observation"][:, 20:])
 
 
+@pytest.mark.slow  # AOTInductor compiles
 @pytest.mark.parametrize("hold, agent_phase_key", [(False, None), (True, None), (True, "phase")])
 def test_compiled_decision_decides_as_the_chain_and_the_actor(hold, agent_phase_key):
     from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -188,8 +190,8 @@ def test_the_noise_streams_of_an_env_are_its_own_and_reproducible():
 
     from helpers import composed
 
-    from phase_rl.factories import build_chain
     from phase_rl.evaluation.closed_loop import with_transforms
+    from phase_rl.factories import build_chain
     from phase_rl.transforms.phase_noise import PhaseNoise
 
     cfg = composed("+experiment=closed_loop")

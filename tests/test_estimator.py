@@ -9,17 +9,17 @@ from phase_rl.data.windows import gather_windows, window_indices
 from phase_rl.errors import CheckpointError, PhaseRLError
 from phase_rl.modules.lstm import TrainedEstimator, sincos_to_phase
 from phase_rl.serving.online import OnlinePhaseEstimator
-from phase_rl.signal.config import FeatureConfig
 from phase_rl.serving.step import (
     calibrate,
     estimate_offline,
     stream_phases,
     trajectory_features,
 )
+from phase_rl.signal.config import FeatureConfig
 
 
 @pytest.mark.parametrize("streaming", [False, True])
-@pytest.mark.parametrize("samples", [20, 200])
+@pytest.mark.parametrize("samples", [20, pytest.param(200, marks=pytest.mark.slow)])
 def test_step_by_step_equals_offline_evaluation(make_oscillation, streaming, samples):
     estimator = untrained(streaming=streaming)
     positions = np.stack([make_oscillation(seed=s, frequency=0.3 + 0.3 * s) for s in range(3)])
@@ -51,6 +51,7 @@ def test_training_windows_are_what_the_stream_sees(make_oscillation):
     torch.testing.assert_close(from_windows, streamed[index[:, 0], index[:, 1]], atol=1e-6, rtol=0)
 
 
+@pytest.mark.slow
 def test_estimate_resamples_other_rates(make_oscillation):
     online = OnlinePhaseEstimator(untrained(), calibration_samples=100)
     at_100 = make_oscillation(seconds=10, rate=100.0)

@@ -14,6 +14,8 @@ from phase_rl.serving.online import OnlinePhaseEstimator
 from phase_rl.serving.step import calibrate, stream_phases
 from phase_rl.signal.features import MIN_EVIDENCE
 
+pytestmark = pytest.mark.slow  # ONNX and AOTInductor exports
+
 onnxruntime = pytest.importorskip("onnxruntime")
 
 CALIBRATION = 50

@@ -3,19 +3,21 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 from helpers import composed, oscillation
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from phase_rl.evaluation.gaps import evaluate_gaps, span_error
 from phase_rl.run import Run
 from phase_rl.serving.online import OnlinePhaseEstimator
-from phase_rl.evaluation.gaps import evaluate_gaps, span_error
 
 ESTIMATOR = OnlinePhaseEstimator.from_checkpoint(calibration_samples=100)
 POSITIONS = oscillation(seconds=10.0)
 
 
+@pytest.mark.slow
 @settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.lists(st.tuples(st.integers(110, 990), st.integers(1, 200)), min_size=1, max_size=6))
 def test_no_nan_after_warmup_with_any_gap_pattern(gaps):
@@ -36,6 +38,7 @@ def test_span_error_averages_inside_each_span_only():
     torch.testing.assert_close(spans, torch.tensor([1.5, 2.0], dtype=torch.float64))
 
 
+@pytest.mark.slow
 def test_gap_stage_on_tiny_data(tmp_path):
     cfg = composed("+experiment=gap_eval", "data=tiny", "trainer.gaps.gap_s=[0.1,1.0]", "trainer.gaps.calibration_samples=50")
     run = Run(dir=tmp_path)

@@ -30,6 +30,8 @@ from phase_rl.trainers.checkpointing import (
     save_training_state,
 )
 
+pytestmark = pytest.mark.slow  # kill-and-resume trainings
+
 torch.set_num_threads(1)
 
 SUPERVISED = [

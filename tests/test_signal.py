@@ -731,6 +731,7 @@ class TestFeatures:
         short, _ = features_offline(offset, RATE, plain_features(handover_s=None), frame, calibration_samples=3)
         assert not torch.allclose(short[250:390], computed[250:390])  # the hand-over did act before
 
+    @pytest.mark.slow
     @pytest.mark.parametrize("scale", ADAPTIVE_SCALES)
     def test_adaptive_scale_is_amplitude_invariant_after_transient(self, scale):
         config = FeatureConfig(scale=scale)

@@ -18,6 +18,8 @@ from phase_rl.errors import PhaseRLError
 from phase_rl.serving.online import OnlinePhaseEstimator
 from phase_rl.stream import StreamConfig, channel_layout, main, parse, run_lsl
 
+pytestmark = pytest.mark.slow  # subprocess and LSL streams
+
 NEXUS = Path(__file__).resolve().parent / "data" / "vicon_nexus_trajectories.csv"
 MARKERS = ("SHO1", "HAN1", "HAN2")  # HAN2 has 12 occluded samples
 SAMPLES = 100  # calibration.samples: warm-up 110 of the recording's 600 samples

@@ -15,7 +15,8 @@ import pytest
 from omegaconf import OmegaConf
 
 from phase_rl import report as report_module
-from phase_rl.train import STAGES
+
+pytestmark = pytest.mark.slow  # sweeps of real jobs
 
 # ci_smoke (tiny data, 1 epoch) made as small as it goes, and its estimator stages only (the
 # whole pipeline is tests/test_cli.py's): every job still trains and evaluates an estimator.
@@ -157,24 +158,28 @@ def test_slurm_launcher_config_reaches_sbatch(tmp_path):
 
 
 def test_a_failing_job_is_reported_and_the_sweep_goes_on(tmp_path):
-    result = sweep(tmp_path, "stages=[typo],[]", "progress=false")
+    """Job 0 fails in its stage (a checkpoint that is not there), job 1 has no stage to run."""
+    result = sweep(tmp_path, "stages=[estimator_eval],[]", "trainer.evaluation.checkpoint=missing.pt", "data=tiny",
+                   "progress=false")
     assert result.returncode == 0, result.stderr[-3000:]
     failures = [line for line in result.stderr.splitlines() if " failed: " in line]
     assert failures == [
-        "job 0 (stages=[typo] progress=False) failed: stages: unknown stage 'typo'; known: " + ", ".join(STAGES)
+        "job 0 (stages=[estimator_eval] trainer.evaluation.checkpoint=missing.pt data=tiny progress=False) "
+        "failed: missing.pt: estimator checkpoint not found"
     ]
     assert "Traceback" not in result.stderr
     failed, finished = job_dirs(tmp_path)
     failure = json.loads((failed / "failed.json").read_text())
-    assert failure["overrides"] == ["stages=[typo]", "progress=False"] and "typo" in failure["error"]
-    assert not (failed / "results.json").exists() and (finished / "results.json").is_file()
+    assert failure["overrides"][0] == "stages=[estimator_eval]" and "missing.pt" in failure["error"]
+    assert "finished" not in json.loads((failed / "results.json").read_text())  # it stopped in its stage
+    assert json.loads((finished / "results.json").read_text())["finished"] is True
 
     out = run("phase_rl.report", str(tmp_path))
     assert out.returncode == 0, out.stderr
-    assert "| 0 | [typo] | failed | stages: unknown stage 'typo'" in out.stdout
-    assert "| 1 | [] | ok |" in out.stdout and "2 jobs, 1 failed" in out.stdout
+    assert "| failed | missing.pt: estimator checkpoint not found" in out.stdout
+    assert "| ok |" in out.stdout and "2 jobs, 1 failed" in out.stdout
     rows = list(csv.DictReader((tmp_path / "report.csv").open()))
-    assert [row["status"] for row in rows] == ["failed", "ok"] and "typo" in rows[0]["error"]
+    assert [row["status"] for row in rows] == ["failed", "ok"] and "missing.pt" in rows[0]["error"]
 
 
 def test_a_bad_override_type_stops_the_sweep_before_any_job(tmp_path):

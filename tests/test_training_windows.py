@@ -1,5 +1,6 @@
 """What the estimator is trained on and with: uniform windows, buffer-calibrated copies, the loss."""
 
+import pytest
 import torch
 
 from phase_rl.data.trajectory import Trajectory
@@ -57,6 +58,7 @@ def fine_tune(tmp_path, *overrides):
     return TrainedEstimator.load(tmp_path / "checkpoints" / "estimator.pt")
 
 
+@pytest.mark.slow
 def test_fine_tuning_starts_from_the_checkpoint_and_keeps_its_normaliser(tmp_path):
     shipped = TrainedEstimator.load()
     unchanged = fine_tune(tmp_path / "lr0", "trainer.supervised.lr=0")  # Adam with lr 0: the start itself
@@ -71,6 +73,7 @@ def test_fine_tuning_starts_from_the_checkpoint_and_keeps_its_normaliser(tmp_pat
     assert all(moved)  # every weight was trained from there
 
 
+@pytest.mark.slow
 def test_fine_tuning_may_change_the_features_and_saves_the_runs(tmp_path):
     """The network's shape must be the parent's; its features are the run's, in training and in
     the checkpoint it is served with."""
