@@ -55,3 +55,38 @@ def test_hydras_compose_api_needs_no_import_of_the_schemas(tmp_path):
             "print(cfg.transforms.name, cfg.transforms.backend, list(map(str, cfg.stages)))\n")
     out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, check=True).stdout
     assert out.split() == ["estimated_phase", "compile", "['closed_loop']"]
+
+
+CHAIN_WITHOUT_HOLD = ("transforms.chain=[{_target_: phase_rl.factories.motion_synthesis}, "
+                      "{_target_: phase_rl.transforms.CalibrationBuffer, samples: 3}, "
+                      "{_target_: phase_rl.factories.phase_estimator}, "
+                      "{_target_: phase_rl.factories.sync_observation, phase_key: phase_est}]")
+
+
+@pytest.mark.parametrize("override, kinds", [
+    (CHAIN_WITHOUT_HOLD, ["MotionSynthesis", "CalibrationBuffer", "PhaseEstimator", "SyncObservation"]),
+    (CHAIN_WITHOUT_HOLD[:-1] + ", {_target_: phase_rl.factories.hold_until_observed}, "
+                              "{_target_: torchrl.envs.StepCounter}]",
+     ["MotionSynthesis", "CalibrationBuffer", "PhaseEstimator", "SyncObservation", "HoldUntilObserved", "StepCounter"]),
+])
+def test_a_transform_dropped_or_added_on_the_command_line_runs(override, kinds):
+    """The closed loop's chain edited from the command line, no code: built, spec-checked, rolled out."""
+    from torchrl.envs import check_env_specs
+
+    from phase_rl.factories import make_env
+
+    cfg = composed("+experiment=closed_loop", "data=tiny", override)
+    env = make_env(cfg, batch_size=[2])
+    assert [type(t).__name__ for t in env.transform] == kinds
+    check_env_specs(env)
+    rollout = env.rollout(20, lambda td: td.set("action", env.action_spec.zero()))
+    assert rollout["next", "observation"].shape == (2, 20, 3)
+
+
+def test_a_chain_entry_without_a_target_is_one_line():
+    from phase_rl.errors import PhaseRLError
+    from phase_rl.factories import build_chain
+
+    cfg = composed("+experiment=closed_loop", "data=tiny", "transforms.chain=[{phase_key: phase}]")
+    with pytest.raises(PhaseRLError, match=r"transforms.chain\[0\]: needs a _target_"):
+        build_chain(cfg)
