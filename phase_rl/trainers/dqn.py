@@ -316,13 +316,19 @@ def validate_and_keep_best(counters: dict, validation_env, actor, dcfg: DictConf
              best["r"], best["frames"])
 
 
+def saved_agent(counters: dict) -> dict:
+    """What the saved agent is: the frames it was saved at and its validation ⟨r⟩ (None: never validated)."""
+    best = counters["best"]
+    return {"saved_at_frames": best["frames"] or counters["frames"],
+            "validation_r_mean": best["r"] if best["state_dict"] is not None else None}
+
+
 def save_trained_agent(cfg: DictConfig, run: Run, actor, base, counters: dict) -> Path:
     """The best validated agent (else the last) in ``dqn/agent_<env>.pt`` (and ``trainer.dqn.checkpoint``)."""
     dcfg, best = cfg.trainer.dqn, counters["best"]
     if best["state_dict"] is not None:
         actor.load_state_dict(best["state_dict"])  # the agent with the best validation <r>
-    extra = {"frames": counters["frames"], "seed": int(cfg.seed), "saved_at_frames": best["frames"] or counters["frames"],
-             "validation_r_mean": best["r"] if best["state_dict"] is not None else None}
+    extra = {"frames": counters["frames"], "seed": int(cfg.seed), **saved_agent(counters)}
     checkpoint = dict(
         actions=base.action_values,
         hidden_sizes=dcfg.hidden_sizes,
@@ -339,7 +345,7 @@ def save_trained_agent(cfg: DictConfig, run: Run, actor, base, counters: dict) -
 
 
 def record_training(run: Run, cfg: DictConfig, base, counters: dict, seconds: float, path: Path) -> None:
-    r_recent, best = counters["r_recent"], counters["best"]
+    r_recent = counters["r_recent"]
     run.record({"dqn": {base.name: {
         "frames": counters["frames"],
         "decisions": counters["frames"] // base.samples_per_decision,
@@ -347,8 +353,7 @@ def record_training(run: Run, cfg: DictConfig, base, counters: dict, seconds: fl
         "num_collectors": int(cfg.trainer.dqn.num_collectors),
         "train_seconds": round(seconds, 2),
         "final_train_r_mean": r_recent if math.isfinite(r_recent) else None,
-        "validation_r_mean": best["r"] if best["state_dict"] is not None else None,
-        "saved_at_frames": best["frames"] or counters["frames"],
+        **saved_agent(counters),
         "checkpoint": str(path),
     }}})
     log.info("dqn %s: %d frames in %.1f s, checkpoint %s", base.name, counters["frames"], seconds, path)
