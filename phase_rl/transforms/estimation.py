@@ -128,7 +128,7 @@ class CalibrationBuffer(_PerSampleTransform):
     PhaseEstimator reads it).
     """
 
-    state_names = ("buffer", "count", "calibration", "ready", "rotation", "all_full")
+    state_names = ("buffer", "count", "calibration", "ready", "rotation", "all_full", "samples_out")
 
     def __init__(self, samples: int = 3, in_key: str = "position", out_key: str = "position_cal",
                  flag_key: str = "calibrated", rotation_key: str = "calibration_rotation",
@@ -140,7 +140,7 @@ class CalibrationBuffer(_PerSampleTransform):
         self.buffer = self.count = self.calibration = None
         self.ready = self.rotation = None  # [B, M] buffer full; [B, M, 3, 3] float32 rotations
         self.all_full = False
-        self._samples_out = None  # [B, M] int64, all ``samples`` (one tensor, written every step)
+        self.samples_out = None  # [B, M] int64, all ``samples`` (one tensor, written every step)
 
     def reset_state(self, mask: torch.Tensor, tensordict: TensorDictBase) -> None:
         position = tensordict.get(self.in_keys[0])
@@ -151,6 +151,7 @@ class CalibrationBuffer(_PerSampleTransform):
             eye = torch.eye(3, dtype=torch.float64, device=dev).expand(*shape[:-1], 3, 3)
             self.calibration = Calibration(torch.zeros(*shape[:-1], 3, dtype=torch.float64, device=dev), eye.clone(),
                                            torch.zeros(shape[:-1], dtype=torch.float64, device=dev))
+            self.samples_out = torch.full_like(self.count, self.samples)
         mask = mask.to(dev)
         self.count[mask] = 0
         self.buffer[mask] = float("nan")
@@ -167,12 +168,10 @@ class CalibrationBuffer(_PerSampleTransform):
         calibrated = self.calibration.apply(position)
         if not self.all_full:
             calibrated = torch.where(self.ready.unsqueeze(-1), calibrated, torch.full_like(calibrated, float("nan")))
-        if self._samples_out is None or self._samples_out.shape != self.count.shape or self._samples_out.device != self.count.device:
-            self._samples_out = torch.full_like(self.count, self.samples)
         tensordict.set(self.out_keys[0], calibrated.float())
         tensordict.set(self.out_keys[1], self.ready)
         tensordict.set(self.out_keys[2], self.rotation)
-        tensordict.set(self.out_keys[3], self._samples_out)
+        tensordict.set(self.out_keys[3], self.samples_out)
         return tensordict
 
     def _fill(self, position: torch.Tensor, rows: torch.Tensor | None) -> None:
