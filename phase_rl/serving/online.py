@@ -9,7 +9,8 @@ from phase_rl.data.trajectory import Trajectory
 from phase_rl.errors import PhaseRLError
 from phase_rl.modules.lstm import TrainedEstimator
 from phase_rl.serving.backends import step_function
-from phase_rl.serving.step import DTYPE, estimate_offline
+from phase_rl.serving.recording import estimate_recording
+from phase_rl.serving.step import DTYPE
 from phase_rl.signal.calibration import Calibration
 
 
@@ -103,14 +104,21 @@ class OnlinePhaseEstimator:
         return phase.cpu().numpy() if as_numpy else phase
 
     def estimate(self, trajectory: Trajectory | np.ndarray, rate: float | None = None) -> np.ndarray:
-        """Causal phases ``[T]`` of a whole trajectory (resampled to the model's rate and back).
+        """Causal phases of a whole recording: ``[T]`` for a trajectory (a :class:`Trajectory`
+        or positions ``[T, 3]``), ``[T, n]`` for ``n`` markers at once (positions ``[T, n, 3]``);
+        at ``rate`` (None: the model's), resampled to the model's rate and back.
 
-        Also sets ``self.measured [T]``: False during warm-up and while extrapolating a gap.
+        The phases :meth:`step` gives sample by sample after ``reset(n)`` (to float rounding:
+        1e-5 rad), computed for the whole recording at once (:func:`estimate_recording`), tens
+        of times faster. Also sets ``self.measured`` (the shape of the phases): False during
+        warm-up and while extrapolating a gap.
         """
         if isinstance(trajectory, Trajectory):
             positions, rate = trajectory.positions, trajectory.rate
         else:
             positions, rate = np.asarray(trajectory, dtype=np.float64), rate or self.rate
+        if positions.ndim not in (2, 3) or positions.shape[-1] != 3:
+            raise PhaseRLError(f"estimate: positions must be [T, 3] or [T, n, 3], got {list(positions.shape)}")
         if len(positions) < self.warmup:
             raise PhaseRLError(
                 f"recording has {len(positions)} samples, shorter than the warm-up of {self.warmup} "
@@ -118,17 +126,24 @@ class OnlinePhaseEstimator:
             )
         resample = abs(rate - self.rate) > 1e-6 * self.rate
         model_positions = _resample(positions, rate, self.rate) if resample else positions
-        phases, measured = estimate_offline(
-            self.estimator, torch.from_numpy(model_positions).unsqueeze(0).to(self.device), self.calibration_samples
-        )
-        phases, measured = phases[0].double().cpu().numpy(), measured[0].cpu().numpy()
+        batch = torch.from_numpy(model_positions.reshape(len(model_positions), -1, 3)).transpose(0, 1)
+        phases, measured = estimate_recording(self.estimator, batch.to(self.device), self.calibration_samples)
+        phases, measured = phases.T.double().cpu().numpy(), measured.T.cpu().numpy()
         if resample:
-            # map back on the input's time axis: interpolate (cos, sin), not the wrapped angle
-            cos_sin = _resample(np.stack([np.cos(phases), np.sin(phases)], -1), self.rate, rate)
-            pad = len(positions) - len(cos_sin)
-            cos_sin = np.concatenate([cos_sin, np.repeat(cos_sin[-1:], pad, 0)]) if pad > 0 else cos_sin[: len(positions)]
-            phases = np.arctan2(cos_sin[:, 1], cos_sin[:, 0])
-            measured = _resample(measured.astype(float)[:, None], self.rate, rate)[:, 0] > 0.5
-            measured = np.concatenate([measured, np.repeat(measured[-1:], pad)]) if pad > 0 else measured[: len(positions)]
-        self.measured = measured
-        return phases
+            phases, measured = _on_input_times(phases, measured, self.rate, rate, len(positions))
+        shape = positions.shape[:-1]
+        self.measured = measured.reshape(shape)
+        return phases.reshape(shape)
+
+
+def _on_input_times(phases: np.ndarray, measured: np.ndarray, rate_model: float, rate: float,
+                    length: int) -> tuple[np.ndarray, np.ndarray]:
+    """Phases and measured flags ``[T', n]`` at the model's rate mapped onto the input's ``length``
+    samples at ``rate``: (cos, sin) interpolated, not the wrapped angle; the last value held."""
+    cos_sin = _resample(np.stack([np.cos(phases), np.sin(phases)], -1), rate_model, rate)
+    flags = _resample(measured.astype(float), rate_model, rate) > 0.5
+    pad = length - len(cos_sin)
+    if pad > 0:
+        cos_sin = np.concatenate([cos_sin, np.repeat(cos_sin[-1:], pad, 0)])
+        flags = np.concatenate([flags, np.repeat(flags[-1:], pad, 0)])
+    return np.arctan2(cos_sin[:length, ..., 1], cos_sin[:length, ..., 0]), flags[:length]

@@ -1,0 +1,98 @@
+"""The whole-recording fast path (``OnlinePhaseEstimator.estimate``, ``estimate_recording``)
+gives the phases of the streaming step, sample by sample: 1e-5 rad, NaN at the same places."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from helpers import oscillation, untrained
+
+from phase_rl.modules.lstm import TrainedEstimator
+from phase_rl.serving.online import OnlinePhaseEstimator, _on_input_times, _resample
+from phase_rl.serving.recording import estimate_recording
+from phase_rl.serving.step import estimate_offline
+
+SHIPPED = TrainedEstimator.load()
+TOLERANCE = 1e-5  # rad
+
+
+def markers(seconds: float, rate: float = 100.0) -> np.ndarray:
+    """Three moving markers ``[T, 3, 3]`` (other frequencies, amplitudes and axes), with gaps:
+    a short one, one longer than the whole cycle's CYCLE_GAP_S, one sample, one at the end."""
+    positions = np.stack([
+        oscillation(seconds, rate, frequency=0.8, seed=1),
+        oscillation(seconds, rate, frequency=1.3, amplitude=0.03, seed=2, axis=(0.1, 0.9, 0.2)),
+        oscillation(seconds, rate, frequency=0.5, amplitude=0.25, seed=3, axis=(0.7, -0.7, 0.1)),
+    ], 1)
+    at = lambda seconds: int(seconds * rate)  # noqa: E731
+    positions[at(2.6): at(2.75), 0] = np.nan
+    positions[at(3.0): at(3.6), 1] = np.nan
+    positions[at(3.3), 2] = np.nan
+    positions[at(seconds - 0.3):, 2, 1] = np.nan
+    return positions
+
+
+def stepped(online: OnlinePhaseEstimator, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Phases and measured flags ``[T, n]`` of ``OnlinePhaseEstimator.step``, sample by sample."""
+    online.reset(positions.shape[1])
+    phases, measured = [], []
+    for sample in positions:
+        phases.append(online.step(sample))
+        measured.append(online.measured.numpy().copy())
+    return np.stack(phases), np.stack(measured)
+
+
+def assert_same_phases(fast: np.ndarray, reference: np.ndarray) -> None:
+    np.testing.assert_array_equal(np.isnan(fast), np.isnan(reference))
+    difference = np.abs(np.angle(np.exp(1j * (fast - reference.astype(np.float64)))))
+    assert np.nanmax(difference) <= TOLERANCE, f"{np.nanmax(difference):.2e} rad"
+
+
+@pytest.mark.parametrize("estimator, samples", [(SHIPPED, 200), (untrained(streaming=False), 20)],
+                         ids=["shipped-buffer-200", "window-network-buffer-20"])
+def test_estimate_equals_the_streaming_step(estimator, samples):
+    """Several markers at once, through gaps, after a long buffer and after a short one (whose
+    first-cycle options the fast path runs through the step itself)."""
+    positions = markers(seconds=4.0)
+    online = OnlinePhaseEstimator(estimator, calibration_samples=samples)
+    reference, reference_measured = stepped(online, positions)
+    fast = online.estimate(positions)
+    assert fast.shape == positions.shape[:2] and np.isfinite(fast[online.warmup:]).all()
+    assert_same_phases(fast, reference)
+    np.testing.assert_array_equal(online.measured, reference_measured)
+    assert not online.measured[np.isnan(positions).any(-1)].any()
+    single = online.estimate(positions[:, 1])  # one marker, [T, 3]
+    assert single.shape == (len(positions),)
+    assert_same_phases(single, reference[:, 1])
+
+
+def test_estimate_of_another_rate_is_the_step_at_the_model_rate_mapped_back():
+    positions = markers(seconds=4.0, rate=250.0)[:, :2]
+    online = OnlinePhaseEstimator(SHIPPED, calibration_samples=150)
+    reference, measured = stepped(online, _resample(positions, 250.0, 100.0))
+    reference, measured = _on_input_times(reference.astype(np.float64), measured, 100.0, 250.0, len(positions))
+    fast = online.estimate(positions, rate=250.0)
+    assert fast.shape == (len(positions), 2)
+    assert_same_phases(fast, reference)
+    np.testing.assert_array_equal(online.measured, measured)
+
+
+def test_whole_recording_calibration_equals_the_offline_step():
+    """``calibration_samples=None`` (no buffer, no hand-over: the plain running statistics)."""
+    positions = torch.from_numpy(markers(seconds=4.0)).transpose(0, 1)
+    reference, reference_measured = estimate_offline(SHIPPED, positions, None)
+    fast, measured = estimate_recording(SHIPPED, positions, None)
+    assert_same_phases(fast.numpy(), reference.numpy())
+    assert torch.equal(measured, reference_measured)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("samples", [200, 3])
+def test_a_long_recording_equals_the_streaming_step(samples):
+    """45 s: the hand-over ends (20 s of evidence), the running statistics go on alone."""
+    positions = markers(seconds=45.0)
+    online = OnlinePhaseEstimator(SHIPPED, calibration_samples=samples)
+    reference, reference_measured = stepped(online, positions)
+    assert_same_phases(online.estimate(positions), reference)
+    np.testing.assert_array_equal(online.measured, reference_measured)
