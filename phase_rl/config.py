@@ -33,6 +33,7 @@ class Stage(StrEnum):
     closed_loop = "closed_loop"
     gap_eval = "gap_eval"
     error_budget = "error_budget"
+    agent_replay = "agent_replay"
 
 
 @dataclass

@@ -172,6 +172,34 @@ class GapEvalConfig:
     seed: int = 0
 
 
+class AgentPolicy(StrEnum):
+    """The policies of the virtual agent (phase_rl.evaluation.agent_loop.POLICIES)."""
+
+    dqn = "dqn"
+    fixed = "fixed"
+    kuramoto = "kuramoto"
+    phase_locking = "phase_locking"
+
+
+@dataclass
+class AgentReplayConfig:
+    """Each policy joins recorded groups from their start (stage ``agent_replay``, docs/agent.md)."""
+
+    source: str | None = None  # null: the synthetic protocol's coupled groups (data.synthetic); else a folder, one group per file
+    groups: list[int] = field(default_factory=lambda: [4, 5, 6])  # synthetic groups (1-based; 4-6: the estimator's test groups)
+    duration_s: float | None = None  # each recording cut to its first duration_s; null: whole
+    policies: list[AgentPolicy] = field(default_factory=lambda: list(AgentPolicy))
+    agent: str = "group1"  # the shipped DQN agent (its env sets dt, decisions, actions, bounds)
+    checkpoint: str | None = None  # a DQN checkpoint instead of the shipped agent
+    calibration_samples: int = 200
+    default_frequency: float | None = None  # rad/s; null: each group's mean frequency (the env's agents start at theirs)
+    lost_after_s: float = 1.0
+    min_participants: int = 2
+    phase_locking_gain: float = 2.0
+    phase_locking_tau_s: float = 0.5
+    figure: bool = True
+
+
 @dataclass
 class TrainerConfig:
     supervised: SupervisedConfig = field(default_factory=SupervisedConfig)
@@ -179,3 +207,4 @@ class TrainerConfig:
     dqn: DQNConfig = field(default_factory=DQNConfig)
     dqn_eval: DQNEvalConfig = field(default_factory=DQNEvalConfig)
     gaps: GapEvalConfig = field(default_factory=GapEvalConfig)
+    agent_replay: AgentReplayConfig = field(default_factory=AgentReplayConfig)
