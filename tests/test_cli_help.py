@@ -110,7 +110,7 @@ def test_string_values_are_taken_as_typed():
 @pytest.mark.parametrize(
     "argv, words",
     [
-        (["input=a", "output=b", "markr=HAN1"], "markr: not a key of estimate; did you mean marker?"),
+        (["input=a", "output=b", "markr=HAN1"], "markr: not a key of estimate; did you mean marker"),
         (["input=a", "output=b", "HAN1"], "'HAN1': expected key=value"),
         (["input=a"], "missing output=..."),
         (["input=a", "output=b", "calibration.samples=many"], "calibration.samples=many:"),
@@ -185,9 +185,9 @@ def test_output_that_is_the_input(tmp_path, capsys):
     assert copy.read_bytes() == NEXUS.read_bytes()
 
 
-def test_input_that_is_a_directory(tmp_path, capsys):
+def test_input_that_is_a_directory_without_recordings(tmp_path, capsys):
     assert estimate.main([f"input={tmp_path}", f"output={tmp_path / 'o.csv'}"]) == 2
-    assert one_error_line(capsys.readouterr().err) == f"error: input={tmp_path}: is a directory, not a file"
+    assert one_error_line(capsys.readouterr().err) == f"error: input={tmp_path}: no recording (.csv, .c3d, .npz) in this folder"
     assert list(tmp_path.iterdir()) == []
 
 

@@ -25,7 +25,7 @@ def markers(seconds: float, rate: float = 100.0) -> np.ndarray:
         oscillation(seconds, rate, frequency=1.3, amplitude=0.03, seed=2, axis=(0.1, 0.9, 0.2)),
         oscillation(seconds, rate, frequency=0.5, amplitude=0.25, seed=3, axis=(0.7, -0.7, 0.1)),
     ], 1)
-    at = lambda seconds: int(seconds * rate)  # noqa: E731
+    at = lambda seconds: int(seconds * rate)
     positions[at(2.6): at(2.75), 0] = np.nan
     positions[at(3.0): at(3.6), 1] = np.nan
     positions[at(3.3), 2] = np.nan
