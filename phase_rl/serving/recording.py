@@ -19,6 +19,7 @@ tests/test_estimate_fast.py proves that its phases are the streaming step's samp
 from __future__ import annotations
 
 import math
+from contextlib import contextmanager
 
 import numpy as np
 import torch
@@ -78,7 +79,20 @@ def _stretches(valid: np.ndarray) -> list[tuple[int, int, int]]:
     return stretches
 
 
+@contextmanager
+def _one_thread():
+    """Torch on one thread meanwhile: the recurrence is thousands of small matrix products, which
+    a second thread only slows down (by 100x on a busy host: the threads wait on each other)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
 @torch.no_grad()
+@_one_thread()
 def _network_phases(estimator: TrainedEstimator, features: torch.Tensor, valid: torch.Tensor,
                     ready: torch.Tensor) -> torch.Tensor:
     """The network's phase ``[N, T]`` at every sample where it is used (``ready``; NaN elsewhere)."""
