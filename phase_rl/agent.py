@@ -291,16 +291,11 @@ def _warn(t: float, message: str) -> None:
     print(f"agent: t={t:.3f} s: {message}", file=sys.stderr, flush=True)
 
 
-def _session(cfg: AgentConfig, layout, rate_in: float, source: str) -> Session:
+def _session(cfg: AgentConfig, layout, rate_in: float, source: str, outputs: Outputs) -> Session:
     """The estimator, the trained agent and the loop for ``layout``'s participants at ``rate_in``."""
     import torch
 
-    from phase_rl.evaluation.agent_loop import (
-        COLUMNS,
-        AgentLoop,
-        AgentSettings,
-        TrainedAgent,
-    )
+    from phase_rl.evaluation.agent_loop import AgentLoop, AgentSettings, TrainedAgent
     from phase_rl.serving.inputs import PhaseStream
     from phase_rl.serving.online import OnlinePhaseEstimator
 
@@ -318,7 +313,7 @@ def _session(cfg: AgentConfig, layout, rate_in: float, source: str) -> Session:
     loop = AgentLoop(PhaseStream(online, layout, cfg.zeros_are_gaps), trained, settings, rate_in, warn=_warn)
     if not loop.resampler.passthrough:
         print(f"agent: input at {rate_in:g} Hz resampled online to the estimator's {online.rate:g} Hz", file=sys.stderr)
-    return Session(cfg, loop, Outputs(cfg, COLUMNS), source)
+    return Session(cfg, loop, outputs, source)
 
 
 def _file_source(cfg: AgentConfig):
@@ -346,9 +341,9 @@ def _file_source(cfg: AgentConfig):
     return layout, np.stack([t.positions for t in trajectories], 1), rate
 
 
-def run_file(cfg: AgentConfig) -> tuple[Session, str]:
+def run_file(cfg: AgentConfig, outputs: Outputs) -> tuple[Session, str]:
     layout, positions, rate = _file_source(cfg)
-    session = _session(cfg, layout, rate, f"from {cfg.input}")
+    session = _session(cfg, layout, rate, f"from {cfg.input}", outputs)
     if cfg.lsl.outlet:
         from phase_rl.serving.inputs import load_pylsl
 
@@ -389,7 +384,7 @@ def _stdin_lines(stdin: TextIO) -> Iterator[tuple[int, list[str] | None, list[st
         yield number, labels, cells
 
 
-def run_stdin(cfg: AgentConfig, stdin: TextIO) -> tuple[Session | None, str]:
+def run_stdin(cfg: AgentConfig, stdin: TextIO, outputs: Outputs) -> tuple[Session, str]:
     """``t,x1,y1,z1,x2,...`` lines (an optional header naming the markers) at the estimator's rate
     (or ``rate=``, checked against the steps of t)."""
     import numpy as np
@@ -404,7 +399,7 @@ def run_stdin(cfg: AgentConfig, stdin: TextIO) -> tuple[Session | None, str]:
                 raise PhaseRLError(f"stdin line {number}: {len(cells)} fields; expected t and 3 per participant (>= 2)")
             layout = channel_layout("stdin", len(cells) - 1, labels, None, cfg.markers, cfg.unit or "m")
             ncols = len(cells)
-            session = _session(cfg, layout, cfg.rate or _model_rate(cfg), "from stdin")
+            session = _session(cfg, layout, cfg.rate or _model_rate(cfg), "from stdin", outputs)
         elif len(cells) != ncols:
             raise PhaseRLError(f"stdin line {number}: {len(cells)} fields, expected {ncols} as on the first data line")
         t = float_cell(number, 0, cells[0])
@@ -457,7 +452,7 @@ def _open_lsl(cfg: AgentConfig, pylsl):
     return inlet, info, layout, rate, where
 
 
-def run_lsl(cfg: AgentConfig, ready=None) -> tuple[Session, str]:
+def run_lsl(cfg: AgentConfig, outputs: Outputs, ready=None) -> tuple[Session, str]:
     """The agent on an LSL stream's markers; ``ready(outlet_info)`` once the outlet exists (tests)."""
     import numpy as np
 
@@ -465,7 +460,7 @@ def run_lsl(cfg: AgentConfig, ready=None) -> tuple[Session, str]:
 
     pylsl = load_pylsl()
     inlet, info, layout, rate, where = _open_lsl(cfg, pylsl)
-    session = _session(cfg, layout, rate, f"from {where}")
+    session = _session(cfg, layout, rate, f"from {where}", outputs)
     try:
         if cfg.lsl.outlet is not False:
             session.outputs.open_outlet(pylsl, cfg.lsl.output or f"{info.name()}_agent", rate,
@@ -494,20 +489,20 @@ def run_lsl(cfg: AgentConfig, ready=None) -> tuple[Session, str]:
 def run(cfg: AgentConfig, stdin: TextIO | None = None, ready=None) -> str:
     """Run the agent; returns the summary line. The CSV is kept on a stop (end, limit, Ctrl-C),
     removed on an error (nothing half-written)."""
-    session, reason, failed, note = None, "interrupted", True, None
+    outputs = Outputs(cfg, session_columns())
+    session, reason, failed = None, "interrupted", True
     try:
         if cfg.source == "file":
-            session, reason = run_file(cfg)
+            session, reason = run_file(cfg, outputs)
         elif cfg.source == "stdin":
-            session, reason = run_stdin(cfg, stdin or sys.stdin)
+            session, reason = run_stdin(cfg, stdin or sys.stdin, outputs)
         else:
-            session, reason = run_lsl(cfg, ready=ready)
+            session, reason = run_lsl(cfg, outputs, ready=ready)
         failed = False
     except (KeyboardInterrupt, _Stop):
         failed = False
     finally:
-        if session is not None:
-            note = session.outputs.close(keep=not failed)
+        note = outputs.close(keep=not failed and session is not None)
     if session is None:
         return "agent: no samples; stopped: interrupted before the first sample"
     return session.summary(reason) + (f"; {note}" if note else "")
