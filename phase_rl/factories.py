@@ -29,7 +29,14 @@ from phase_rl.envs.kuramoto import zero_action_index
 from phase_rl.errors import PhaseRLError
 from phase_rl.modules.lstm import TrainedEstimator
 from phase_rl.signal.motion import reference_parameters
-from phase_rl.transforms import HoldUntilObserved, MotionSynthesis, PhaseEstimator, PhaseNoise, SyncObservation
+from phase_rl.transforms import (
+    BaselineEstimator,
+    HoldUntilObserved,
+    MotionSynthesis,
+    PhaseEstimator,
+    PhaseNoise,
+    SyncObservation,
+)
 from phase_rl.transforms.seeding import noise_seed
 
 NOISE_UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
@@ -56,18 +63,33 @@ def reference_trajectory(cfg: DictConfig) -> torch.Tensor:
 
 
 def motion_synthesis(cfg: DictConfig, seed: int, **keys) -> MotionSynthesis:
-    """MotionSynthesis with the ellipse of ``transforms.motion.reference`` and its noise, the
-    env's ``"motion"`` noise stream (``noise_seed``)."""
+    """MotionSynthesis with the axes of ``transforms.motion.reference`` and its noise, the
+    env's ``"motion"`` noise stream (``noise_seed``); ``transforms.motion.waveform=strokes``:
+    each oscillator with the stroke shape of a participant of the synthetic protocol."""
     motion = cfg.transforms.motion
     alpha, beta = reference_parameters(reference_trajectory(cfg))
     noise_m = float(motion.noise) * NOISE_UNITS[str(motion.noise_unit)]
-    return MotionSynthesis(alpha, beta, noise_m, seed=noise_seed(seed, "motion"), **keys)
+    waveform = None
+    if str(motion.waveform) == "strokes":
+        from phase_rl.data.config import SyntheticConfig
+        from phase_rl.data.synthetic import stroke_waveforms
+
+        oscillators = len(cfg.env.natural_frequencies) + 1
+        waveform = torch.from_numpy(stroke_waveforms(SyntheticConfig(seed=int(motion.stroke_seed)), 1, oscillators))
+    return MotionSynthesis(alpha, beta, noise_m, seed=noise_seed(seed, "motion"), waveform=waveform, **keys)
 
 
 def phase_estimator(cfg: DictConfig, device: torch.device, **keys) -> PhaseEstimator:
     """PhaseEstimator of ``transforms.checkpoint`` (None: the shipped estimator) run by ``transforms.backend``."""
     estimator = TrainedEstimator.load(cfg.transforms.checkpoint, device)
     return PhaseEstimator(estimator, backend=str(cfg.transforms.backend), **keys)
+
+
+def baseline_estimator(cfg: DictConfig, **keys) -> BaselineEstimator:
+    """BaselineEstimator of ``transforms.baseline`` at the env's rate (1 / ``env.dt``)."""
+    baseline = cfg.transforms.baseline
+    parameters = OmegaConf.to_container(baseline.parameters, resolve=True)
+    return BaselineEstimator(str(baseline.name), 1.0 / float(cfg.env.dt), parameters, **keys)
 
 
 def sync_observation(cfg: DictConfig, phase_key: str = "phase", agent_phase_key: str | None = None,

@@ -22,6 +22,7 @@ from phase_rl.signal.baselines import (
     estimate_baseline,
     phase_portrait,
 )
+from phase_rl.signal.portrait_stream import PhasePortraitStream
 
 torch.set_num_threads(1)
 
@@ -222,3 +223,53 @@ def test_documented_alternatives():
         echt(x, RATE, band="narrow")
     with pytest.raises(ValueError):
         echt(x, RATE, passes=0)
+
+
+# ---------------------------------------------------------------------------------------
+# The streaming phase portrait equals the batch function.
+
+
+def _test_signals(seed: int) -> np.ndarray:
+    """Four rows of noisy oscillations of different frequency, amplitude and centre, each
+    unmeasured for its first few samples (a calibration buffer filling)."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(2500) / RATE
+    rows = [a * np.cos(2 * np.pi * f * t * (1 + 0.1 * np.sin(0.2 * t)) + p) + c + 0.001 * rng.standard_normal(len(t))
+            for f, p, a, c in [(0.5, 0.0, 1.0, 0.2), (1.2, 1.0, 0.1, 0.0), (0.3, 2.0, 0.05, -0.1), (0.9, 0.3, 0.3, 0.0)]]
+    x = np.stack(rows)
+    for row, leading in enumerate((0, 3, 50, 200)):
+        x[row, :leading] = np.nan
+    return x
+
+
+@pytest.mark.parametrize("parameters", [
+    {}, {"smoothing_hz": None}, {"cycles": None}, {"frequency_window_s": None},
+    {"frequency_window_s": 1.0, "cycles": 1.0, "amplitude_window_s": 4.0}, {"centre": False, "smoothing_hz": 2.0},
+])
+def test_streaming_phase_portrait_equals_the_batch_function(parameters):
+    x = _test_signals(0)
+    reference = phase_portrait(x, RATE, **parameters)
+    stream = PhasePortraitStream(len(x), RATE, **parameters)
+    streamed = np.stack([stream.step(x[:, k]) for k in range(x.shape[1])], 1)
+    assert (np.isnan(streamed) == np.isnan(reference)).all()
+    both = np.isfinite(reference)
+    assert np.abs(np.angle(np.exp(1j * (streamed[both] - reference[both])))).max() < 1e-9
+
+
+def test_a_reset_row_of_the_streaming_phase_portrait_starts_again():
+    x = _test_signals(1)
+    stream = PhasePortraitStream(len(x), RATE)
+    for k in range(700):
+        stream.step(x[:, k])
+    stream.reset(np.array([True, False, False, True]))
+    later = x[:, 700:]
+    streamed = np.stack([stream.step(later[:, k]) for k in range(later.shape[1])], 1)
+    for row in (0, 3):  # as if the recording started at sample 700
+        reference = phase_portrait(later[row], RATE)
+        assert (np.isnan(streamed[row]) == np.isnan(reference)).all()
+        both = np.isfinite(reference)
+        assert np.abs(np.angle(np.exp(1j * (streamed[row, both] - reference[both])))).max() < 1e-6
+    continued = phase_portrait(x[1], RATE)[700:]  # a row not reset goes on with its history
+    assert np.nanmax(np.abs(np.angle(np.exp(1j * (streamed[1] - continued))))) < 1e-9
+    with pytest.raises(ValueError, match="rms"):
+        PhasePortraitStream(2, RATE, amplitude="range")

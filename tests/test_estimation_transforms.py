@@ -210,3 +210,51 @@ def test_the_noise_streams_of_an_env_are_its_own_and_reproducible():
     for again, first in zip(draws(1000), streams):
         torch.testing.assert_close(again, first, atol=0, rtol=0)
     assert not torch.equal(draws(2000)[1], streams[1])
+
+
+def stroke_table(oscillators=8, samples=1024):
+    from phase_rl.data.config import SyntheticConfig
+    from phase_rl.data.synthetic import stroke_waveforms
+
+    return torch.from_numpy(stroke_waveforms(SyntheticConfig(seed=5), 1, oscillators, samples))
+
+
+def test_strokes_with_a_cosine_table_are_the_ellipse_and_human_like_ones_are_not():
+    from phase_rl.signal.motion import ellipse_from_phase, stroke_from_phase
+
+    grid = torch.arange(4096, dtype=torch.float64) * 2 * torch.pi / 4096
+    ellipse_table = torch.stack([torch.cos(grid), torch.sin(grid)]).expand(8, 2, 4096)
+    phase = torch.rand(6, 8, dtype=torch.float64) * 40 - 20
+    alpha, beta = ALPHA.double(), BETA.double()
+    assert torch.allclose(stroke_from_phase(phase, alpha, beta, ellipse_table), ellipse_from_phase(phase, alpha, beta), atol=1e-6)
+    strokes = stroke_from_phase(phase, alpha, beta, stroke_table().double())
+    assert (strokes - ellipse_from_phase(phase, alpha, beta)).abs().amax() > 0.01 * float(BETA[0])
+    assert torch.allclose(strokes[..., 2], alpha[2].expand(6, 8))  # the ellipse's plane
+
+
+def test_the_chain_runs_with_strokes_and_with_the_streaming_phase_portrait():
+    from phase_rl.errors import PhaseRLError
+    from phase_rl.modules.qnet import load_agent, shipped_checkpoint
+    from phase_rl.transforms.baseline import BaselineEstimator
+    from phase_rl.transforms.decision import CompiledDecision
+
+    base = KuramotoEnv(batch_size=[2], seed=3, **GROUP1)
+    flat = torch.tensor([0.15, 0.005, 0.0])  # the loop's reference: beta_y = range(y) / 6, a flat ellipse
+    env = TransformedEnv(base, Compose(
+        MotionSynthesis(ALPHA, flat, noise_m=0.0001, seed=1, waveform=stroke_table()),
+        CalibrationBuffer(3),
+        BaselineEstimator("phase_portrait", rate=100.0),
+        SyncObservation(phase_key="phase_est"),
+        HoldUntilObserved(hold=5),
+    ))
+    check_env_specs(env)
+    td = env.rollout(600, break_when_any_done=False)
+    valid = td["next", "phase_est_valid"]
+    assert not valid[:, :200].any() and valid[:, 300:].all()  # l = 3, then the portrait's 2 s warm-up
+    error = circular_error(td["next", "phase_est"].double(), td["next", "phase"].double())[:, 300:]
+    assert error.mean() < 0.5  # it tracks the strokes' phase (their waveform biases it)
+    with pytest.raises(PhaseRLError, match="human-like strokes"):
+        CompiledDecision(TransformedEnv(KuramotoEnv(batch_size=[1], seed=3, **GROUP1), Compose(
+            MotionSynthesis(ALPHA, BETA, noise_m=0.0, waveform=stroke_table()), CalibrationBuffer(3),
+            PhaseEstimator(untrained()), SyncObservation(phase_key="phase_est"))),
+            load_agent(shipped_checkpoint("group1")))

@@ -648,6 +648,26 @@ def _trajectory(cfg: SyntheticConfig, part: _Participant, draw: _TrialDraw, sess
     )
 
 
+def stroke_waveforms(cfg: SyntheticConfig, group: int, count: int, samples: int = 1024) -> np.ndarray:
+    """``[count, 2, samples]``: the waveform of participants 1..``count`` of ``group`` (1-based)
+    on the latent-phase grid ``2 pi k / samples``: row 0 the primary component ``g(psi(phi))``
+    (half peak-to-peak 1, maximum at phi = 0), row 1 the ellipse component ``sin psi(phi)``.
+
+    The participants' persistent traits (harmonics, stroke asymmetry, dwell) as ``generate``
+    draws them, without a trial's variations: the human-like strokes that the closed loop's
+    motion synthesis can drive with the oscillators' phases.
+    """
+    phi = np.linspace(0.0, _TWO_PI, samples, endpoint=False)
+    rows = []
+    for p in range(count):
+        base = _participant(cfg, group - 1, p).shape
+        shape = _Shape(h2=base.h2, a2=base.a2, h3=base.h3, a3=base.a3, asym=base.asym,
+                       dwell=_dwell_coefficient(base.dwell)).normalise()
+        psi = shape.stroke_phase(phi)
+        rows.append(np.stack([shape.primary(psi), np.sin(psi)]))
+    return np.stack(rows)
+
+
 def generate(cfg: SyntheticConfig | None = None) -> list[Trajectory]:
     """The synthetic protocol dataset, deterministic from ``cfg.seed``.
 

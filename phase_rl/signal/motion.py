@@ -5,6 +5,11 @@
 alpha is the mid-range and beta_x = range(x) / 2, beta_y = range(y) / 6 of the reference
 trajectory *after calibration* (its movement axis on +x), so that theta = 0 falls at the
 maximum of the principal axis, as in the labels.
+
+Human-like strokes replace ``(cos theta, sin theta)`` by a tabulated waveform per oscillator
+(``waveform [M, 2, K]`` on the phase grid ``2 pi k / K``, e.g.
+:func:`phase_rl.data.synthetic.stroke_waveforms`), linearly interpolated: the synthetic
+generator's stroke shapes driven by the oscillators' phases.
 """
 
 from __future__ import annotations
@@ -32,11 +37,32 @@ def ellipse_from_phase(phase: torch.Tensor, alpha: torch.Tensor, beta: torch.Ten
     )
 
 
+def stroke_from_phase(phase: torch.Tensor, alpha: torch.Tensor, beta: torch.Tensor, waveform: torch.Tensor) -> torch.Tensor:
+    """Noise-free positions ``[..., M, 3]`` for phases ``[..., M]``: ``alpha + beta * (w_0, w_1, 0)``
+    with oscillator m's waveform ``waveform[m] [2, K]`` interpolated at its phase."""
+    samples = waveform.shape[-1]
+    where = torch.remainder(phase.double(), 2 * torch.pi) * (samples / (2 * torch.pi))
+    low = where.floor()
+    fraction = (where - low).to(phase.dtype)
+    low = low.long() % samples
+    high = (low + 1) % samples
+    table = waveform.to(phase).expand(*phase.shape[:-1], *waveform.shape)  # [..., M, 2, K]
+
+    def at(index: torch.Tensor) -> torch.Tensor:
+        return torch.gather(table, -1, index.unsqueeze(-1).unsqueeze(-1).expand(*index.shape, 2, 1)).squeeze(-1)
+
+    shape = at(low) * (1 - fraction).unsqueeze(-1) + at(high) * fraction.unsqueeze(-1)  # [..., M, 2]
+    alpha, beta = alpha.to(phase), beta.to(phase)
+    return torch.cat([alpha[:2] + beta[:2] * shape, alpha[2].expand(*phase.shape, 1)], -1)
+
+
 def motion_from_phase(
-    phase: torch.Tensor, alpha: torch.Tensor, beta: torch.Tensor, noise: float, generator: torch.Generator | None = None
+    phase: torch.Tensor, alpha: torch.Tensor, beta: torch.Tensor, noise: float, generator: torch.Generator | None = None,
+    waveform: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """Positions ``[..., 3]`` for phases ``[...]``; ``noise`` is the std in metres."""
-    clean = ellipse_from_phase(phase, alpha, beta)
+    """Positions ``[..., 3]`` for phases ``[...]``; ``noise`` is the std in metres; ``waveform``
+    (``[M, 2, K]``, phases ``[..., M]``): human-like strokes instead of the ellipse."""
+    clean = ellipse_from_phase(phase, alpha, beta) if waveform is None else stroke_from_phase(phase, alpha, beta, waveform)
     if noise > 0:
         clean = clean + noise * torch.randn(clean.shape, generator=generator, dtype=clean.dtype, device=clean.device)
     return clean

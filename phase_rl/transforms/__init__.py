@@ -11,6 +11,7 @@ YAML chain of ``phase_rl/conf/transforms``.
 import importlib
 
 _MODULES = {
+    "BaselineEstimator": "baseline",
     "CalibrationBuffer": "estimation",
     "MotionSynthesis": "estimation",
     "PhaseEstimator": "estimation",

@@ -27,16 +27,31 @@ class LengthUnit(StrEnum):
     mm = "mm"
 
 
+class Waveform(StrEnum):
+    ellipse = "ellipse"  # the paper's synthesis: (cos theta, sin theta) along the reference's axes
+    strokes = "strokes"  # human-like: the synthetic generator's stroke shapes (phase_rl.data.synthetic.stroke_waveforms)
+
+
 @dataclass
 class MotionConfig:
     reference: str = "test:0"  # a recording path, or "<split>:<index>" of the dataset
     noise: float = 0.1  # the paper's sigma = 0.1, in the unit of its Vicon data (mm)
     noise_unit: LengthUnit = LengthUnit.mm
+    waveform: Waveform = Waveform.ellipse
+    stroke_seed: int = 20261223  # strokes: oscillator i moves like participant i of group 1 of the protocol at this seed
 
 
 def true_phase_chain() -> list[Any]:
     """The shipped default chain (conf/transforms/true_phase.yaml): the observation of the true phases."""
     return [{"_target_": "phase_rl.factories.sync_observation", "phase_key": "phase"}]
+
+
+@dataclass
+class BaselineInLoopConfig:
+    """The classical estimator of ``transforms=phase_portrait`` (phase_rl.transforms.baseline)."""
+
+    name: str = "phase_portrait"  # a streaming baseline (phase_rl.transforms.baseline.STREAMING_BASELINES)
+    parameters: dict[str, Any] = field(default_factory=dict)  # keyword arguments of the baseline (its tuned values)
 
 
 @dataclass
@@ -49,3 +64,4 @@ class TransformsConfig:
     calibration_samples: int = 3  # the CalibrationBuffer's l (the paper's closed loop: 3)
     checkpoint: str | None = None  # estimator checkpoint; None: the shipped one
     backend: Backend = Backend.torch
+    baseline: BaselineInLoopConfig = field(default_factory=BaselineInLoopConfig)

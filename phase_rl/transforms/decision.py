@@ -81,6 +81,9 @@ def fusable_chain(transforms: list) -> tuple:
             wanted = expected.__name__ if expected else "nothing"
             raise PhaseRLError(f"CompiledDecision: cannot fuse transform {position} ({type(transform).__name__}); "
                                f"the fusable chain (estimated_phase) has {wanted} there")
+    if isinstance(transforms[0], MotionSynthesis) and transforms[0].waveform is not None:
+        raise PhaseRLError("CompiledDecision: cannot fuse transform 0 (MotionSynthesis with human-like strokes); "
+                           "the fused graph synthesises the ellipse")
     if len(transforms) < 4:
         raise PhaseRLError(f"CompiledDecision: the chain ends after {len(transforms)} transforms; it needs "
                            "MotionSynthesis, CalibrationBuffer, PhaseEstimator and SyncObservation")

@@ -89,15 +89,17 @@ class _PerSampleTransform(Transform):
 
 class MotionSynthesis(_PerSampleTransform):
     """``position [B, M, 3]`` (metres) from ``phase [B, M]`` with the paper's synthesis equation
-    (``phase_rl.signal.motion.motion_from_phase``), its noise drawn from a generator seeded ``seed``."""
+    (``phase_rl.signal.motion.motion_from_phase``), its noise drawn from a generator seeded ``seed``.
+    ``waveform [M, 2, K]``: human-like strokes instead of the ellipse (``stroke_from_phase``)."""
 
     state_names = ("generator",)
 
     def __init__(self, alpha: torch.Tensor, beta: torch.Tensor, noise_m: float, seed: int = 0,
-                 in_key: str = "phase", out_key: str = "position"):
+                 in_key: str = "phase", out_key: str = "position", waveform: torch.Tensor | None = None):
         super().__init__(in_keys=[in_key], out_keys=[out_key])
         self.register_buffer("alpha", torch.as_tensor(alpha, dtype=torch.float32))
         self.register_buffer("beta", torch.as_tensor(beta, dtype=torch.float32))
+        self.register_buffer("waveform", None if waveform is None else torch.as_tensor(waveform, dtype=torch.float32))
         self.noise_m = float(noise_m)
         self.seed = int(seed)
         self.generator = torch.Generator().manual_seed(self.seed)
@@ -110,7 +112,8 @@ class MotionSynthesis(_PerSampleTransform):
     def advance(self, tensordict: TensorDictBase, rows: torch.Tensor | None) -> TensorDictBase:
         phase = tensordict.get(self.in_keys[0])
         self.generator_on(phase.device)
-        tensordict.set(self.out_keys[0], motion_from_phase(phase.float(), self.alpha, self.beta, self.noise_m, self.generator))
+        tensordict.set(self.out_keys[0], motion_from_phase(phase.float(), self.alpha, self.beta, self.noise_m, self.generator,
+                                                          self.waveform))
         return tensordict
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
