@@ -151,6 +151,22 @@ def test_file_replay_writes_the_columns(tmp_path, capsys):
     np.testing.assert_allclose(values[:, 3], 0.1 * np.cos(values[:, 1]), atol=2e-6)  # motion from its phase
 
 
+def test_the_replay_table_reports_the_dqns_paired_differences():
+    from phase_rl.evaluation.agent_replay import replay_table, summarise
+
+    r = {"dqn": [0.9, 0.8, 0.85], "fixed": [0.79, 0.71, 0.74], "phase_locking": [0.95, 0.86, 0.9]}
+    entries = {f"g{i}": {"r_without_agent": 0.9, **{p: {"r_mean": r[p][i], "phase_error_estimated": 0.1,
+               "phase_error_true": 0.1, "default_share": 0.0} for p in r}} for i in range(3)}
+    summary = summarise(entries, list(r))
+    for other in ("fixed", "phase_locking"):  # dqn − baseline, paired over the groups
+        assert summary["paired"][other]["mean"] == pytest.approx(np.mean(np.subtract(r["dqn"], r[other])))
+    assert summary["paired"]["fixed"]["low"] > 0 > summary["paired"]["phase_locking"]["high"]
+    table = replay_table(summary, list(r), 3)
+    fixed = f"| fixed | {np.mean(r['fixed']):.4f} ± {np.std(r['fixed']):.4f} |"
+    assert fixed in table and f"{summary['paired']['fixed']['mean']:+.4f} (" in table and "do not react" in table
+
+
+@pytest.mark.slow  # 6-20 s on a shared 2-core machine
 def test_agent_replay_stage_on_a_tiny_group(tmp_path):
     cfg = composed("+experiment=agent_replay", "data.synthetic.groups=1", "data.synthetic.participants=2",
                    "data.synthetic.trials=2", "data.synthetic.duration_s=[5,5]", "trainer.agent_replay.groups=[1]",
