@@ -13,12 +13,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-
 from helpers import composed
+
 from phase_rl import agent
 from phase_rl.envs.kuramoto import KuramotoEnv
 from phase_rl.errors import PhaseRLError
-from phase_rl.evaluation.agent_loop import COLUMNS, AgentController, AgentSettings, ModelRateResampler, TrainedAgent, agent_env
+from phase_rl.evaluation.agent_loop import (
+    COLUMNS,
+    AgentController,
+    AgentSettings,
+    ModelRateResampler,
+    TrainedAgent,
+    agent_env,
+)
 from phase_rl.signal.circular import wrap
 from phase_rl.train import run_stages
 
