@@ -34,6 +34,7 @@ class Stage(StrEnum):
     gap_eval = "gap_eval"
     error_budget = "error_budget"
     agent_replay = "agent_replay"
+    report = "report"
 
 
 @dataclass

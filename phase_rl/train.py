@@ -36,6 +36,7 @@ STAGES = {
     "gap_eval": "phase_rl.evaluation.gaps:evaluate_gaps",
     "error_budget": "phase_rl.evaluation.error_budget:evaluate_error_budget",
     "agent_replay": "phase_rl.evaluation.agent_replay:run_agent_replay",
+    "report": "phase_rl.evaluation.report:run_report",
 }
 
 

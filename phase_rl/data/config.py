@@ -40,6 +40,26 @@ class SyntheticConfig:
 
 
 @dataclass
+class OutOfFamilyConfig:
+    """Out-of-family test motion (phase_rl/data/out_of_family.py): minimum-jerk strokes."""
+
+    seed: int = 20261222
+    participants: int = 24
+    trials: int = 4
+    duration_s: float = 40.0
+    rate: float = 100.0
+    frequency_hz: list[float] = field(default_factory=lambda: [0.3, 1.2])
+    amplitude_m: list[float] = field(default_factory=lambda: [0.025, 0.225])  # half peak-to-peak
+    stroke_ratio: list[float] = field(default_factory=lambda: [0.7, 1.4])  # outward / return duration
+    dwell_s: list[float] = field(default_factory=lambda: [0.0, 0.6])
+    hesitation_probability: float = 0.15
+    hesitation_s: list[float] = field(default_factory=lambda: [0.1, 0.3])
+    amplitude_drift: float = 0.3
+    wobble_deg: float = 10.0
+    noise_m: list[float] = field(default_factory=lambda: [0.001, 0.002])
+
+
+@dataclass
 class SplitConfig:
     """Groups 1-3: 70 % train / 30 % val by trajectory; groups 4-6: test (never seen)."""
 

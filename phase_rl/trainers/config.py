@@ -4,7 +4,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from enum import StrEnum
+from typing import Any
 
+from phase_rl.data.config import OutOfFamilyConfig, SyntheticConfig
 from phase_rl.errors import PhaseRLError
 
 
@@ -200,11 +202,94 @@ class AgentReplayConfig:
     figure: bool = True
 
 
+class ReportPart(StrEnum):
+    """The parts of the report (phase_rl/evaluation/report): each writes <part>.json and <part>.md."""
+
+    tuning = "tuning"
+    estimators = "estimators"
+    closed_loop = "closed_loop"
+    control = "control"
+    regimes = "regimes"
+
+
+def estimator_grids() -> dict[str, dict[str, list[Any]]]:
+    """The baselines' search spaces (docs/protocol.md, section 4): 36 points each."""
+    return {
+        "phase_portrait": {"amplitude_window_s": [4.0, 8.0, 12.0], "smoothing_hz": [None, 0.5, 0.8, 1.2, 2.0, 3.0],
+                           "cycles": [1.0, 2.0]},
+        "echt": {"window_s": [1.0, 2.0, 3.0, 4.0], "bandwidth": [4.0, 8.0, 16.0], "cycles": [0.5, 1.0, 2.0]},
+        "afo": {"coupling": [5.0, 10.0, 20.0, 40.0], "frequency_gain": [2.5, 5.0, 10.0],
+                "amplitude_window_s": [10.0, 20.0, 30.0]},
+    }
+
+
+@dataclass
+class EstimatorReportConfig:
+    """Sets, tuning and scoring of the estimators (docs/protocol.md, sections 2-4)."""
+
+    test_data: SyntheticConfig = field(default_factory=lambda: SyntheticConfig(seed=20261221))
+    ood: OutOfFamilyConfig = field(default_factory=OutOfFamilyConfig)
+    grids: dict[str, dict[str, list[Any]]] = field(default_factory=estimator_grids)
+    buffer_samples: list[int] = field(default_factory=lambda: [3, 10, 20, 100, 200, 1000, 2000])
+    buffer_score_from_s: float = 23.0  # every l scored from the same sample: 20 s of the largest buffer + 3 s
+    resamples: int = 10_000  # bootstrap resamples of participants
+    max_trajectories: int | None = None  # per set (None: all); small settings for tests
+
+
+@dataclass
+class LoopReportConfig:
+    """The closed loop of docs/protocol.md, section 5."""
+
+    seeds: list[int] = field(default_factory=lambda: [6000, 7000, 8000])
+    trials: int = 50  # per seed
+    duration_s: float = 30.0
+    motions: list[str] = field(default_factory=lambda: ["ellipse", "strokes"])
+    noise_mm: list[float] = field(default_factory=lambda: [0.1, 1.0])
+    arms: list[str] = field(default_factory=lambda: ["estimated_phase", "phase_portrait"])  # beside true_phase
+    spread_agents: dict[str, list[str]] = field(default_factory=dict)  # group -> more agents (packaged names or paths)
+    paper_seed: int = 1000
+    paper_trials: int = 5
+
+
+@dataclass
+class ControlReportConfig:
+    """The control baselines' tuning and test (docs/protocol.md, section 6)."""
+
+    gains: list[float] = field(default_factory=lambda: [0.5, 1.0, 2.0, 4.0, 8.0])
+    taus_s: list[float] = field(default_factory=lambda: [0.25, 0.5, 1.0])
+    validation_seeds: list[int] = field(default_factory=lambda: [4000, 5000])
+    validation_trials: int = 50
+
+
+@dataclass
+class RegimeReportConfig:
+    """The Kuramoto regime table (docs/protocol.md, section 7): name -> adjacency, the divisor
+    of K in the per-edge coupling, and the agent trained in it per group."""
+
+    regimes: dict[str, dict[str, Any]] = field(default_factory=dict)
+    seeds: list[int] = field(default_factory=lambda: [4000, 5000])
+    trials: int = 50
+
+
+@dataclass
+class ReportConfig:
+    """``+experiment=report``: the protocol's measurements, part by part."""
+
+    parts: list[ReportPart] = field(default_factory=lambda: list(ReportPart))
+    dir: str | None = None  # where the parts write and read each other's results (None: the run's folder)
+    groups: list[str] = field(default_factory=lambda: ["group1", "group2"])
+    estimators: EstimatorReportConfig = field(default_factory=EstimatorReportConfig)
+    closed_loop: LoopReportConfig = field(default_factory=LoopReportConfig)
+    control: ControlReportConfig = field(default_factory=ControlReportConfig)
+    regimes: RegimeReportConfig = field(default_factory=RegimeReportConfig)
+
+
 @dataclass
 class TrainerConfig:
     supervised: SupervisedConfig = field(default_factory=SupervisedConfig)
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
     dqn: DQNConfig = field(default_factory=DQNConfig)
     dqn_eval: DQNEvalConfig = field(default_factory=DQNEvalConfig)
+    report: ReportConfig = field(default_factory=ReportConfig)
     gaps: GapEvalConfig = field(default_factory=GapEvalConfig)
     agent_replay: AgentReplayConfig = field(default_factory=AgentReplayConfig)

@@ -1,0 +1,112 @@
+"""The report of docs/results.md, by one command (stage ``report``, docs/protocol.md):
+
+    python -m phase_rl.train +experiment=report [trainer.report.parts=[...]] [trainer.report.dir=DIR]
+
+Parts, in order: ``tuning`` (the estimator baselines' grid search on ``val``), ``estimators``
+(every set, intervals clustered by participant, the buffer table), ``closed_loop`` (three
+estimator arms, two motions, two noise levels, fresh seeds), ``control`` (phase locking tuned on
+validation seeds, the DQN against every control baseline) and ``regimes`` (topology and coupling
+normalisation). Each writes ``<part>.json`` and ``<part>.md`` in ``trainer.report.dir`` (the
+run's folder by default) and rewrites ``report.md`` from every part found there, so parts can
+run as separate processes into one folder; ``estimators`` and ``closed_loop`` read the tuned
+parameters from ``tuning.json`` there.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import platform
+import subprocess
+from datetime import date
+from pathlib import Path
+
+from omegaconf import DictConfig, OmegaConf
+
+from phase_rl.errors import PhaseRLError
+from phase_rl.run import Run, atomic_write_text
+
+log = logging.getLogger("phase_rl")
+
+TITLES = {"tuning": "Estimator baselines tuned on val", "estimators": "Phase estimation",
+          "closed_loop": "Closed loop", "control": "Control baselines", "regimes": "Kuramoto regime"}
+
+
+def commit() -> str:
+    """The checkout's commit (``+dirty`` with uncommitted changes), or ``unknown``."""
+    root = Path(__file__).resolve().parents[3]
+    try:
+        head = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head + ("+dirty" if dirty else "")
+
+
+def tuned_parameters(folder: Path) -> dict:
+    """The tuning part's chosen parameters per baseline (``tuning.json`` in ``folder``)."""
+    path = folder / "tuning.json"
+    if not path.exists():
+        raise PhaseRLError(f"trainer.report.parts: {path} is missing; run the part 'tuning' into this folder first")
+    return {name: entry for name, entry in json.loads(path.read_text())["baselines"].items()}
+
+
+def run_part(cfg: DictConfig, run: Run, part: str, folder: Path) -> tuple[dict, str]:
+    from phase_rl.evaluation.report import control, estimators, loop, regimes
+
+    if part == "tuning":
+        results = {"baselines": estimators.run_tuning(cfg)}
+        return results, estimators.tuning_table(results["baselines"])
+    if part == "estimators":
+        results = estimators.run_estimators(cfg, tuned_parameters(folder))
+        return results, estimators.estimator_tables(results)
+    if part == "closed_loop":
+        portrait = tuned_parameters(folder).get("phase_portrait", {}).get("chosen", {})
+        results = loop.run_loop(cfg, run, portrait)
+        return results, loop.loop_tables(results)
+    if part == "control":
+        results = control.run_control(cfg)
+        return results, control.control_tables(results)
+    results = regimes.run_regimes(cfg)
+    return results, regimes.regime_tables(results)
+
+
+def assemble(folder: Path) -> str:
+    """report.md: every part's tables found in ``folder``, each under its heading with its provenance."""
+    sections = []
+    for part, title in TITLES.items():
+        path = folder / f"{part}.md"
+        if path.exists():
+            meta = json.loads((folder / f"{part}.json").read_text())["provenance"]
+            sections.append(f"## {title}\n\ncommit {meta['commit']}, {meta['date']}, {meta['machine']}, "
+                            f"{meta['seconds']:.0f} s\n\n{path.read_text()}")
+    return "# Report (docs/protocol.md)\n\n" + "\n".join(sections)
+
+
+def run_report(cfg: DictConfig, run: Run) -> None:
+    """The ``report`` stage: every part of ``trainer.report.parts`` in order."""
+    import time
+
+    rcfg = cfg.trainer.report
+    folder = Path(rcfg.dir) if rcfg.dir else run.dir
+    folder.mkdir(parents=True, exist_ok=True)
+    for part in [str(p) for p in rcfg.parts]:
+        log.info("report part %s", part)
+        start = time.perf_counter()
+        results, table = run_part(cfg, run, part, folder)
+        results["provenance"] = {"commit": commit(), "date": date.today().isoformat(), "seconds": time.perf_counter() - start,
+                                 "machine": f"{platform.machine()}, {platform.system()}, {_cores()} cores",
+                                 "config": OmegaConf.to_container(rcfg, resolve=True, enum_to_str=True)}
+        atomic_write_text(folder / f"{part}.json", json.dumps(results, indent=1, default=float) + "\n")
+        atomic_write_text(folder / f"{part}.md", table)
+        atomic_write_text(folder / "report.md", assemble(folder))
+        run.record({"report": {part: str(folder / f"{part}.json")}})
+        print(table)
+
+
+def _cores() -> int:
+    import os
+
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
