@@ -14,6 +14,8 @@ parameters from ``tuning.json`` there.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import logging
 import platform
@@ -53,24 +55,26 @@ def tuned_parameters(folder: Path) -> dict:
     return {name: entry for name, entry in json.loads(path.read_text())["baselines"].items()}
 
 
-def run_part(cfg: DictConfig, run: Run, part: str, folder: Path) -> tuple[dict, str]:
+def run_part(cfg: DictConfig, run: Run, part: str, folder: Path) -> dict:
     from phase_rl.evaluation.report import control, estimators, loop, regimes
 
     if part == "tuning":
-        results = {"baselines": estimators.run_tuning(cfg)}
-        return results, estimators.tuning_table(results["baselines"])
+        return {"baselines": estimators.run_tuning(cfg)}
     if part == "estimators":
-        results = estimators.run_estimators(cfg, tuned_parameters(folder))
-        return results, estimators.estimator_tables(results)
+        return estimators.run_estimators(cfg, tuned_parameters(folder))
     if part == "closed_loop":
-        portrait = tuned_parameters(folder).get("phase_portrait", {}).get("chosen", {})
-        results = loop.run_loop(cfg, run, portrait)
-        return results, loop.loop_tables(results)
+        return loop.run_loop(cfg, run, tuned_parameters(folder).get("phase_portrait", {}).get("chosen", {}))
     if part == "control":
-        results = control.run_control(cfg)
-        return results, control.control_tables(results)
-    results = regimes.run_regimes(cfg)
-    return results, regimes.regime_tables(results)
+        return control.run_control(cfg)
+    return regimes.run_regimes(cfg)
+
+
+def _table(part: str, results: dict) -> str:
+    from phase_rl.evaluation.report import control, estimators, loop, regimes
+
+    tables = {"tuning": lambda r: estimators.tuning_table(r["baselines"]), "estimators": estimators.estimator_tables,
+              "closed_loop": loop.loop_tables, "control": control.control_tables, "regimes": regimes.regime_tables}
+    return tables[part](results)
 
 
 def assemble(folder: Path) -> str:
@@ -95,15 +99,43 @@ def run_report(cfg: DictConfig, run: Run) -> None:
     for part in [str(p) for p in rcfg.parts]:
         log.info("report part %s", part)
         start = time.perf_counter()
-        results, table = run_part(cfg, run, part, folder)
+        results = run_part(cfg, run, part, folder)
         results["provenance"] = {"commit": commit(), "date": date.today().isoformat(), "seconds": time.perf_counter() - start,
                                  "machine": f"{platform.machine()}, {platform.system()}, {_cores()} cores",
                                  "config": OmegaConf.to_container(rcfg, resolve=True, enum_to_str=True)}
-        atomic_write_text(folder / f"{part}.json", json.dumps(results, indent=1, default=float) + "\n")
-        atomic_write_text(folder / f"{part}.md", table)
-        atomic_write_text(folder / "report.md", assemble(folder))
+        with _locked(folder):
+            results = _merged(folder / f"{part}.json", results)
+            table = _table(part, results)
+            atomic_write_text(folder / f"{part}.json", json.dumps(results, indent=1, default=float) + "\n")
+            atomic_write_text(folder / f"{part}.md", table)
+            atomic_write_text(folder / "report.md", assemble(folder))
         run.record({"report": {part: str(folder / f"{part}.json")}})
         print(table)
+
+
+MERGED_KEYS = ("groups", "baselines")  # a part run for some groups (baselines) adds them to the folder's results
+
+
+@contextlib.contextmanager
+def _locked(folder: Path):
+    """An exclusive lock on ``folder``'s report, so that parts running side by side merge their results."""
+    with open(folder / ".report.lock", "w") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def _merged(path: Path, results: dict) -> dict:
+    """``results`` with the groups (or baselines) of the part's earlier results in ``path`` that it did not run."""
+    if not path.exists():
+        return results
+    earlier = json.loads(path.read_text())
+    for key in MERGED_KEYS:
+        if key in results and key in earlier:
+            results[key] = {**earlier[key], **results[key]}
+    return results
 
 
 def _cores() -> int:
