@@ -68,6 +68,7 @@ TINY = [
     "trainer.report.control.gains=[2.0,4.0]", "trainer.report.control.taus_s=[0.5]",
     "trainer.report.control.validation_seeds=[4000]", "trainer.report.control.validation_trials=2",
     "trainer.report.regimes.seeds=[4000]", "trainer.report.regimes.trials=2",
+    "trainer.report.replay_groups=[1]", "trainer.agent_replay.duration_s=12", "trainer.agent_replay.calibration_samples=100",
     "trainer.report.regimes.regimes.complete_k7.agents.group1=dqn_group1.pt",  # any agent: the table's code
     "trainer.report.regimes.regimes.complete_k56.agents.group1=dqn_group1.pt",
 ]
@@ -82,7 +83,7 @@ def test_the_report_command_writes_every_table_on_tiny_settings(tmp_path):
     folder = tmp_path / "report"
     report = (folder / "report.md").read_text()
     for title in ("Estimator baselines tuned on val", "Phase estimation", "Closed loop", "Control baselines",
-                  "Kuramoto regime"):
+                  "Kuramoto regime", "The agent in replayed groups"):
         assert f"## {title}" in report
     estimators = json.loads((folder / "estimators.json").read_text())
     assert set(estimators["sets"]) == {"val", "dev", "test", "ood"}
@@ -99,6 +100,9 @@ def test_the_report_command_writes_every_table_on_tiny_settings(tmp_path):
     assert set(regimes["regimes"]) == {"ring", "complete_k7", "complete_k56"}
     assert regimes["decision"]["default"] in regimes["regimes"]
     assert json.loads((folder / "closed_loop.json").read_text())["provenance"]["commit"]
+    replay = json.loads((folder / "agent_replay.json").read_text())
+    assert replay["phase_locking"]["gain"] == control["tuning"]["chosen"]["gain"]  # the control part's tuning
+    assert replay["groups"] >= 1 and not replay["participants_react"]
 
 
 def test_the_loop_needs_the_tuning_part_first(tmp_path):

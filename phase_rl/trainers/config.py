@@ -210,6 +210,7 @@ class ReportPart(StrEnum):
     closed_loop = "closed_loop"
     control = "control"
     regimes = "regimes"
+    agent_replay = "agent_replay"
 
 
 def estimator_grids() -> dict[str, dict[str, list[Any]]]:
@@ -282,6 +283,7 @@ class ReportConfig:
     closed_loop: LoopReportConfig = field(default_factory=LoopReportConfig)
     control: ControlReportConfig = field(default_factory=ControlReportConfig)
     regimes: RegimeReportConfig = field(default_factory=RegimeReportConfig)
+    replay_groups: list[int] = field(default_factory=lambda: [1, 2, 3])  # agent_replay: groups of the fresh test protocol
 
 
 @dataclass

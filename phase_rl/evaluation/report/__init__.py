@@ -5,8 +5,9 @@
 Parts, in order: ``tuning`` (the estimator baselines' grid search on ``val``), ``estimators``
 (every set, intervals clustered by participant, the buffer table), ``closed_loop`` (three
 estimator arms, two motions, two noise levels, fresh seeds), ``control`` (phase locking tuned on
-validation seeds, the DQN against every control baseline) and ``regimes`` (topology and coupling
-normalisation). Each writes ``<part>.json`` and ``<part>.md`` in ``trainer.report.dir`` (the
+validation seeds, the DQN against every control baseline), ``regimes`` (topology and coupling
+normalisation) and ``agent_replay`` (every policy joins replayed groups of the fresh protocol).
+Each writes ``<part>.json`` and ``<part>.md`` in ``trainer.report.dir`` (the
 run's folder by default) and rewrites ``report.md`` from every part found there, so parts can
 run as separate processes into one folder; ``estimators`` and ``closed_loop`` read the tuned
 parameters from ``tuning.json`` there.
@@ -31,7 +32,8 @@ from phase_rl.run import Run, atomic_write_text
 log = logging.getLogger("phase_rl")
 
 TITLES = {"tuning": "Estimator baselines tuned on val", "estimators": "Phase estimation",
-          "closed_loop": "Closed loop", "control": "Control baselines", "regimes": "Kuramoto regime"}
+          "closed_loop": "Closed loop", "control": "Control baselines", "regimes": "Kuramoto regime",
+          "agent_replay": "The agent in replayed groups"}
 
 
 def commit() -> str:
@@ -56,7 +58,7 @@ def tuned_parameters(folder: Path) -> dict:
 
 
 def run_part(cfg: DictConfig, run: Run, part: str, folder: Path) -> dict:
-    from phase_rl.evaluation.report import control, estimators, loop, regimes
+    from phase_rl.evaluation.report import control, estimators, loop, regimes, replay
 
     if part == "tuning":
         return {"baselines": estimators.run_tuning(cfg)}
@@ -66,14 +68,17 @@ def run_part(cfg: DictConfig, run: Run, part: str, folder: Path) -> dict:
         return loop.run_loop(cfg, run, tuned_parameters(folder).get("phase_portrait", {}).get("chosen", {}))
     if part == "control":
         return control.run_control(cfg)
+    if part == "agent_replay":
+        return replay.run_replay(cfg, folder)
     return regimes.run_regimes(cfg)
 
 
 def _table(part: str, results: dict) -> str:
-    from phase_rl.evaluation.report import control, estimators, loop, regimes
+    from phase_rl.evaluation.report import control, estimators, loop, regimes, replay
 
     tables = {"tuning": lambda r: estimators.tuning_table(r["baselines"]), "estimators": estimators.estimator_tables,
-              "closed_loop": loop.loop_tables, "control": control.control_tables, "regimes": regimes.regime_tables}
+              "closed_loop": loop.loop_tables, "control": control.control_tables, "regimes": regimes.regime_tables,
+              "agent_replay": replay.replay_tables}
     return tables[part](results)
 
 
