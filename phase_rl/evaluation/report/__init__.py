@@ -101,11 +101,12 @@ def run_report(cfg: DictConfig, run: Run) -> None:
     rcfg = cfg.trainer.report
     folder = Path(rcfg.dir) if rcfg.dir else run.dir
     folder.mkdir(parents=True, exist_ok=True)
+    revision = commit()  # the code the parts run, as it was when they started
     for part in [str(p) for p in rcfg.parts]:
         log.info("report part %s", part)
         start = time.perf_counter()
         results = run_part(cfg, run, part, folder)
-        results["provenance"] = {"commit": commit(), "date": date.today().isoformat(), "seconds": time.perf_counter() - start,
+        results["provenance"] = {"commit": revision, "date": date.today().isoformat(), "seconds": time.perf_counter() - start,
                                  "machine": f"{platform.machine()}, {platform.system()}, {_cores()} cores",
                                  "config": OmegaConf.to_container(rcfg, resolve=True, enum_to_str=True)}
         with _locked(folder):
