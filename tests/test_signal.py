@@ -254,7 +254,7 @@ class TestLabels:
     def test_cosine_arbitrary_phase_and_length_edges(self, seed):
         """Arbitrary frequency in [0.2, 1.5] Hz, start phase and duration in [20, 60] s: edge effects.
 
-        Measured over 300 such records (seeded; see docs/decisions.md): the worst error is
+        Measured over 300 such records (seeded; see docs/decisions/001-signal-conventions.md): the worst error is
         0.086 rad at >= 2 periods from either end (0.042 at >= 5 periods), 0.49 rad at >= 1 s,
         and up to 2.9 rad on the last samples (the even mirror padding turns the record around
         at a point that is not an extremum, and the FFT wraps the padded record around); the mean

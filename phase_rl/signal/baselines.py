@@ -28,7 +28,7 @@ Shared behaviour (all three):
 * **Inputs/outputs.** ``x`` is a numpy array or a torch tensor, ``[N, T]`` or ``[T]``; the
   phases come back in the same kind, shape and (floating) dtype. Computation is float64 numpy.
 
-Tuning (docs/decisions.md) was done on the synthetic protocol's train + val split (144
+Tuning (docs/decisions/008-estimator-baselines.md) was done on the synthetic protocol's train + val split (144
 trajectories, whole-trajectory calibration) against the offline labels, scored from 3 s
 after the start to 1 s before the end; the defaults below are the tuned settings. Mean
 circular error +- std over trajectories (train+val / test, rad): ecHT 0.088 +- 0.030 /
@@ -331,7 +331,7 @@ def echt(
       ``frequency_window_s`` seconds, or over one period of the previous f0 (``"period"``,
       default: a mean over a whole cycle is free of the within-cycle ripple of a
       non-sinusoidal movement).
-    * Tuned (docs/decisions.md): one-period windows put f0 on an FFT bin, and a wide band
+    * Tuned (docs/decisions/008-estimator-baselines.md): one-period windows put f0 on an FFT bin, and a wide band
       (factor 8) keeps the harmonics that the Hilbert labels also contain.
 
     Samples before the first one are held at its value (the band-pass rejects a constant).

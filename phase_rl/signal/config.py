@@ -32,15 +32,15 @@ class FeatureConfig:
     prior_frequency_hz: float = 0.7
     # after a buffer shorter than this, the centre starts from the mean over the last whole cycle;
     # None: the running mean from the start, as a checkpoint saved before it existed was trained
-    # (docs/decisions.md)
+    # (docs/decisions/022-whole-cycle-handover.md)
     handover_s: float | None = 20.0
     # after a buffer shorter than HALF_CYCLE_BUFFER_S, before the first whole cycle, once both turning
     # points have been seen: the mean and RMS amplitude of the half cycle between them instead of
-    # the running ones (docs/decisions.md)
+    # the running ones (docs/decisions/033-half-cycle-centre.md)
     half_cycle_centre: bool = True
     # after a buffer of at most MIN_EVIDENCE samples, until the second turning point: the features'
     # position around the centre of a harmonic oscillation fitted to the samples since the start
-    # (docs/decisions.md)
+    # (docs/decisions/034-harmonic-fit.md)
     harmonic_centre: bool = True
 
     def __post_init__(self) -> None:

@@ -3,7 +3,7 @@
 Edge effects: the analytic signal of a finite record is distorted near both ends. The
 projection is extended at each end by its mirror image (``edge_pad_s`` seconds, even
 reflection) before the Hilbert transform and the padding is cropped afterwards; scoring
-additionally skips the first and last second of every trajectory (see docs/decisions.md).
+additionally skips the first and last second of every trajectory (see docs/decisions/001-signal-conventions.md).
 Gaps (NaN samples) are filled by linear interpolation for labelling only.
 """
 

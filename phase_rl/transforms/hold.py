@@ -4,7 +4,7 @@ Before the estimator's first phase of an oscillator (a calibration buffer and a 
 l + w samples), ``phase_est`` is a placeholder 0 and the observation built on it says the
 group is in phase. A decision on it would change the agent's frequency on nothing, and on a
 partly synchronised group those first decisions set the course of the whole trial
-(docs/decisions.md). So, while any oscillator of an env has no estimate yet, the action
+(docs/decisions/021-hold-until-observed.md). So, while any oscillator of an env has no estimate yet, the action
 applied to that env is ``hold``, the action Δω = 0.
 """
 

@@ -3,7 +3,7 @@
 An agent trained on the exact phases of the simulation meets, in the closed loop, phases
 estimated with errors of a few hundredths of a radian; ``PhaseNoise`` adds N(0, σ) per
 oscillator and sample to ``in_key`` and writes ``out_key``, which SyncObservation then reads
-(``trainer.dqn.phase_noise``; docs/decisions.md, "An agent trained on noisy phases").
+(``trainer.dqn.phase_noise``; docs/decisions/039-phase-noise-training.md).
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ The env draws its initial phases and its frequency noise from a generator seeded
 env's seed. A transform whose generator were seeded the same would repeat those draws a
 sample or so apart, so that measurement noise and process noise were one and the same.
 ``noise_seed`` gives each noise stream a seed of its own, derived from the env's seed, so
-that one seed still fixes everything an env draws (docs/decisions.md, "Seeds of the noise").
+that one seed still fixes everything an env draws (docs/decisions/040-noise-streams.md).
 """
 
 from __future__ import annotations

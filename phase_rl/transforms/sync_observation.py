@@ -5,7 +5,7 @@
 arg q > 0: the agent leads the others' mean field; 1 − |q| is 0 when the others are all
 at one phase. The phases come from one key (``phase`` true, ``phase_est`` estimated); the
 agent's own θ_a may come from another (``agent_phase_key="phase"``: a virtual agent knows its
-own phase, and only the others' are estimated; docs/decisions.md).
+own phase, and only the others' are estimated; docs/decisions/036-known-agent-phase.md).
 """
 
 from __future__ import annotations

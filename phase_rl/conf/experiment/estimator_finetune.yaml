@@ -3,13 +3,13 @@
 # (data/synthetic_xl.yaml; test is still groups 4-6), then evaluate it online: the weights
 # and the normaliser of trainer.supervised.init_checkpoint (default: the shipped one) are
 # trained on for 3 epochs at a quarter of the learning rate of +experiment=estimator, with
-# the chord loss (docs/decisions.md, "The chord loss").
+# the chord loss (docs/decisions/030-chord-loss.md).
 # The shipped checkpoint (phase_rl/checkpoints/estimator.pt) is four rounds of this
-# experiment (three run in the tenth session, one in the eleventh), each on the one before,
-# from the checkpoint shipped before them (commit f2f9253, itself this experiment with the
-# MSE run in the eighth session on commit a101556's; docs/decisions.md, "More participants"
-# and "The chord loss"); since the thirteenth session its weights are served with
-# model.features.half_cycle_centre=true, since the fourteenth also with
+# experiment (rounds 1-3 shipped in commit 6a77555, round 4 in 107a4c5), each on the one
+# before, from the checkpoint shipped before them (commit f2f9253, itself this experiment with
+# the MSE, commit 50fa175, on commit a101556's; docs/decisions/ records 025 and 030, 031); since commit 48594a9
+# (2026-12-18) its weights are served with
+# model.features.half_cycle_centre=true, since commit 89bfe66 (2026-12-18) also with
 # model.features.harmonic_centre=true, which they were trained without. To reproduce them
 # (the rounds ran before the options existed, hence their =false):
 #   mkdir -p round0/checkpoints

@@ -1,6 +1,6 @@
 # phase_rl's default estimator: the paper's LSTM (128 units, dropout 0.2) run in streaming
 # mode (state carried sample to sample) on adaptively calibrated, phase-portrait-scaled
-# features (see docs/decisions.md). The features are the schema's defaults
+# features (see docs/decisions/ records 003, 009, 022, 033, 034). The features are the schema's defaults
 # (phase_rl/signal/features.py, FeatureConfig), those of the shipped estimator: scale
 # adaptive, time constant 3 s, running axis; the whole-cycle centre after a buffer shorter
 # than 20 s (handover_s); the first cycle's half-cycle centre after a buffer under 1 s

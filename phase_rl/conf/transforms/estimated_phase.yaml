@@ -1,7 +1,7 @@
 # The agent sees phases estimated online by the LSTM from synthetic 3-D motion (the paper's
 # closed loop): MotionSynthesis -> CalibrationBuffer (the first transforms.calibration_samples
 # samples, 3 as in the paper) -> PhaseEstimator -> SyncObservation; the agent holds its
-# frequency until every oscillator has an estimate (HoldUntilObserved, docs/decisions.md).
+# frequency until every oscillator has an estimate (HoldUntilObserved, docs/decisions/ records 021).
 # Drop, add or reorder entries here or in a new file of this folder: no code changes.
 name: estimated_phase
 chain:

@@ -1,6 +1,6 @@
 # As estimated_phase, but the agent's own phase is read from the env, as a virtual agent
-# knows its own phase; only the others' phases are estimated (docs/decisions.md, "The agent's
-# own phase").
+# knows its own phase; only the others' phases are estimated 
+# (docs/decisions/036-known-agent-phase.md).
 name: estimated_phase_known_agent
 chain:
   - _target_: phase_rl.factories.motion_synthesis
