@@ -27,6 +27,8 @@ def test_the_wheel_runs_the_smoke_experiment_from_another_directory(tmp_path):
     where = subprocess.run([python, "-c", "import phase_rl.config as c; print(c.CONF_DIR)"], cwd=elsewhere,
                            check=True, capture_output=True, text=True).stdout.strip()
     assert where.startswith(str(tmp_path / "venv")) and (Path(where) / "experiment" / "ci_smoke.yaml").is_file()
+    shipped = Path(where).parent / "checkpoints"
+    assert (shipped / "estimator.pt").is_file() and (shipped / "agents" / "group1_ring_seed11.pt").is_file()  # the report's agents
     result = subprocess.run([python, "-m", "phase_rl.train", "+experiment=ci_smoke", "progress=false",
                              f"hydra.run.dir={elsewhere / 'run'}"], cwd=elsewhere, capture_output=True, text=True,
                             timeout=1200)
