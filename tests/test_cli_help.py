@@ -255,7 +255,7 @@ def test_train_overrides_that_are_fine_pass():
 @pytest.mark.parametrize(
     "command, argv, words",
     [
-        ("estimate", ["input={tmp}", "output={tmp}/o.csv"], "is a directory"),
+        ("estimate", ["input={tmp}", "output={tmp}/o.csv"], "no recording (.csv, .c3d, .npz) in this folder"),
         ("estimate", ["input=" + str(NEXUS), "output={tmp}"], "is a directory"),
         ("estimate", ["input=" + str(NEXUS), "output=/proc/o.csv"], "cannot write in /proc"),
         ("estimate", ["input=" + str(NEXUS), "output={tmp}/o.csv", "markr=HAN1"], "markr"),

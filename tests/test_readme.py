@@ -35,6 +35,13 @@ def test_the_section_has_the_commands_the_issue_asks_for():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("command", section_commands())
+def estimate_tables(output):
+    """The CSV ``estimate`` wrote, or each of those in the folder it wrote (``output=DIR/``)."""
+    paths = sorted(output.glob("*.csv")) if output.is_dir() else [output]
+    assert paths, f"{output}: nothing written"
+    return [np.genfromtxt(path, delimiter=",", names=True) for path in paths]
+
+
 def test_readme_command_runs(tmp_path, command):
     argv = shlex.split(command)
     assert argv[:2] == ["python", "-m"]
@@ -47,8 +54,12 @@ def test_readme_command_runs(tmp_path, command):
     result = subprocess.run([sys.executable, "-m", *argv], check=False, capture_output=True, text=True, cwd=tmp_path, timeout=600)
     assert result.returncode == 0, result.stderr[-2000:]
     for output in outputs:
-        table = np.genfromtxt(output, delimiter=",", names=True)
-        assert table.dtype.names == ("t", "phase", "valid") and np.isfinite(table["phase"][-100:]).all()
+        for table in estimate_tables(output):
+            phases = [name for name in table.dtype.names if name.startswith("phase")]
+            valid = [name for name in table.dtype.names if name.startswith("valid")]
+            assert table.dtype.names[0] == "t" and len(phases) == len(valid) >= 1
+            # one marker (t,phase,valid) or markers=all (t,phase_<m>,valid_<m>, ...); some markers may stay still
+            assert any(np.isfinite(table[name][-100:]).all() for name in phases)
     if argv[0] == "phase_rl.train":
         assert (tmp_path / "run" / "results.json").is_file() and "phase_portrait" in result.stdout
     if "--help" in argv:
