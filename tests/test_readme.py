@@ -33,8 +33,6 @@ def test_the_section_has_the_commands_the_issue_asks_for():
     assert any("+experiment=estimator_eval" in c and "data.source=" in c and "data.marker=" in c for c in commands)
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("command", section_commands())
 def estimate_tables(output):
     """The CSV ``estimate`` wrote, or each of those in the folder it wrote (``output=DIR/``)."""
     paths = sorted(output.glob("*.csv")) if output.is_dir() else [output]
@@ -42,6 +40,8 @@ def estimate_tables(output):
     return [np.genfromtxt(path, delimiter=",", names=True) for path in paths]
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("command", section_commands())
 def test_readme_command_runs(tmp_path, command):
     argv = shlex.split(command)
     assert argv[:2] == ["python", "-m"]
