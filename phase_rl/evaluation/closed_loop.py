@@ -5,7 +5,7 @@ once seeing the true phases of the simulation (``transforms=true_phase``), once 
 phases the LSTM estimates online from synthetic 3-D motion (``transforms=estimated_phase``).
 Reported: <r> for both, Student's t-test for independent samples (the paper's), the phase
 error in the loop (the paper's mean Delta theta), and, since the two runs of a trial share
-its seed, the paired difference of <r> with its confidence interval (docs/results.md §3).
+its seed, the paired difference of <r> with its confidence interval (docs/results.md, section 4).
 """
 
 from __future__ import annotations

@@ -91,10 +91,22 @@ def control_tables(results: dict) -> str:
                                                           f"τ = {entry['tuning']['chosen']['tau_s']:g} s)")
             lines.append(f"| {group} | {label} | {b['r']:.4f} | {d['mean']:+.4f} ({d['low']:+.4f} to {d['high']:+.4f}) "
                          f"| {'yes' if b['significant'] else 'no'} |")
-    lines += ["", "| group | phase locking K (rad/s per rad) | τ (s) | validation ⟨r⟩ |", "| --- | --- | --- | --- |"]
-    for group, entry in results["groups"].items():
-        for point in entry["tuning"]["points"]:
-            chosen = point["gain"] == entry["tuning"]["chosen"]["gain"] and point["tau_s"] == entry["tuning"]["chosen"]["tau_s"]
-            mark = "**" if chosen else ""
-            lines.append(f"| {group} | {mark}{point['gain']:g}{mark} | {point['tau_s']:g} | {point['val_r']:.4f} |")
+    lines += ["", *tuning_grid(results)]
     return "\n".join(lines) + "\n"
+
+
+def tuning_grid(results: dict) -> list[str]:
+    """Markdown rows: the phase-locking search, validation ⟨r⟩ per gain (rows) and τ (columns); **bold**: chosen."""
+    taus = sorted({p["tau_s"] for entry in results["groups"].values() for p in entry["tuning"]["points"]})
+    lines = ["| group | K (rad/s per rad) | " + " | ".join(f"τ = {tau:g} s" for tau in taus) + " |",
+             "|" + " --- |" * (2 + len(taus))]
+    for group, entry in results["groups"].items():
+        chosen = entry["tuning"]["chosen"]
+        for gain in sorted({p["gain"] for p in entry["tuning"]["points"]}):
+            cells = []
+            for tau in taus:
+                point = next((p for p in entry["tuning"]["points"] if p["gain"] == gain and p["tau_s"] == tau), None)
+                text = f"{point['val_r']:.4f}" if point else "—"
+                cells.append(f"**{text}**" if chosen == {"gain": gain, "tau_s": tau} else text)
+            lines.append(f"| {group} | {gain:g} | " + " | ".join(cells) + " |")
+    return lines
