@@ -12,15 +12,14 @@ from __future__ import annotations
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.data import Composite
 
 from phase_rl.signal.portrait_stream import PhasePortraitStream
-from phase_rl.transforms.estimation import _PerSampleTransform, reset_rows
+from phase_rl.transforms.estimation import _PhaseOutput, reset_rows
 
 STREAMING_BASELINES = {"phase_portrait": PhasePortraitStream}
 
 
-class BaselineEstimator(_PerSampleTransform):
+class BaselineEstimator(_PhaseOutput):
     """``phase_est [B, M]`` and ``phase_est_valid [B, M]`` from ``position_cal [B, M, 3]`` by the
     streaming baseline ``name`` with ``parameters`` (its keyword arguments), at ``rate`` Hz;
     0 / False before its first estimate (the calibration buffer, then the method's warm-up)."""
@@ -51,13 +50,4 @@ class BaselineEstimator(_PerSampleTransform):
             raise ValueError("BaselineEstimator: a partial reset (some envs only) is not supported")
         newest = position[..., 0].double().cpu().reshape(-1).numpy()
         phase = torch.from_numpy(self.stream.step(newest)).reshape(position.shape[:-1])
-        phase = phase.to(device=position.device, dtype=torch.float32)
-        tensordict.set(self.out_keys[0], torch.nan_to_num(phase, nan=0.0))
-        tensordict.set(self.out_keys[1], torch.isfinite(phase))
-        return tensordict
-
-    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        shape = observation_spec[self.in_keys[0]].shape[:-1]
-        self._add_spec(observation_spec, self.out_keys[0], shape)
-        self._add_spec(observation_spec, self.out_keys[1], shape, torch.bool)
-        return observation_spec
+        return self._write_phase(tensordict, phase.to(device=position.device, dtype=torch.float32))

@@ -87,6 +87,22 @@ class _PerSampleTransform(Transform):
         observation_spec[key] = spec(shape=shape, dtype=dtype, device=observation_spec.device)
 
 
+class _PhaseOutput(_PerSampleTransform):
+    """An estimator of ``[B, M]`` phases from ``in_keys[0] [B, M, 3]``: writes ``out_keys[0]``
+    (0 where there is no estimate) and ``out_keys[1]`` (whether there is one)."""
+
+    def _write_phase(self, tensordict: TensorDictBase, phase: torch.Tensor) -> TensorDictBase:
+        tensordict.set(self.out_keys[0], torch.nan_to_num(phase, nan=0.0))
+        tensordict.set(self.out_keys[1], torch.isfinite(phase))
+        return tensordict
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        shape = observation_spec[self.in_keys[0]].shape[:-1]
+        self._add_spec(observation_spec, self.out_keys[0], shape)
+        self._add_spec(observation_spec, self.out_keys[1], shape, torch.bool)
+        return observation_spec
+
+
 class MotionSynthesis(_PerSampleTransform):
     """``position [B, M, 3]`` (metres) from ``phase [B, M]`` with the paper's synthesis equation
     (``phase_rl.signal.motion.motion_from_phase``), its noise drawn from a generator seeded ``seed``.
@@ -204,7 +220,7 @@ class CalibrationBuffer(_PerSampleTransform):
         return observation_spec
 
 
-class PhaseEstimator(_PerSampleTransform):
+class PhaseEstimator(_PhaseOutput):
     """Runs the trained estimator on every sample of every oscillator (no gradients).
 
     Reads what a CalibrationBuffer writes (``position_cal``, ``calibrated``,
@@ -253,13 +269,4 @@ class PhaseEstimator(_PerSampleTransform):
             self.state = state
         else:
             self.state = self.step.update_where(self.state, rows.unsqueeze(-1).expand(calibrated.shape[:-1]).reshape(-1), state)
-        phase = phase.reshape(calibrated.shape[:-1])
-        tensordict.set(self.out_keys[0], torch.nan_to_num(phase, nan=0.0))
-        tensordict.set(self.out_keys[1], torch.isfinite(phase))
-        return tensordict
-
-    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        shape = observation_spec[self.in_keys[0]].shape[:-1]
-        self._add_spec(observation_spec, self.out_keys[0], shape)
-        self._add_spec(observation_spec, self.out_keys[1], shape, torch.bool)
-        return observation_spec
+        return self._write_phase(tensordict, phase.reshape(calibrated.shape[:-1]))
