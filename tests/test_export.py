@@ -189,3 +189,26 @@ def test_packed_state_holds_every_state_tensor_exactly():
     for name, original, restored in zip(STATE_NAMES, state_tensors(state), state_tensors(layout.unpack(packed))):
         assert restored.shape == original.shape and restored.dtype == original.dtype, name
         assert torch.equal(restored.nan_to_num(-7.0), original.nan_to_num(-7.0)), name
+
+
+def test_the_compiled_step_is_cached_on_disk_and_reused(positions, tmp_path, monkeypatch):
+    """The first compile backend of a machine compiles and caches its package; a later one (a
+    new process, here a new estimator object) loads it without compiling and steps alike."""
+    from phase_rl.serving import backends
+
+    monkeypatch.setenv("PHASE_RL_CACHE", str(tmp_path))
+    first = OnlinePhaseEstimator.from_checkpoint(calibration_samples=CALIBRATION, backend="compile")
+    first.reset(3)
+    expected = np.stack([first.step(sample) for sample in positions[:300]])
+    assert len(list((tmp_path / "compiled").glob("step-*.pt2"))) == 1
+
+    def no_compiling(*args, **kwargs):
+        raise AssertionError("compiled again despite the cache")
+
+    monkeypatch.setattr(backends.torch._inductor, "aoti_compile_and_package", no_compiling)
+    second = OnlinePhaseEstimator.from_checkpoint(calibration_samples=CALIBRATION, backend="compile")
+    second.reset(3)
+    phases = np.stack([second.step(sample) for sample in positions[:300]])
+    assert np.array_equal(np.isnan(phases), np.isnan(expected)) and np.allclose(phases, expected, equal_nan=True, atol=0)
+    other = backends.compiled_cache_path(TrainedEstimator.load(), 4, torch.device("cpu"))
+    assert other != next((tmp_path / "compiled").glob("step-*.pt2"))  # another shape, another package

@@ -9,9 +9,14 @@ state; with the eager :class:`phase_rl.serving.step.EagerStep` they are the ``to
 
 from __future__ import annotations
 
+import hashlib
 import io
 import logging
 import math
+import os
+import platform
+import shutil
+import sys
 import tempfile
 import warnings
 from dataclasses import fields
@@ -207,15 +212,44 @@ class PackedStep(torch.nn.Module):
         return phase, measured, self.layout.pack(new_state)
 
 
-def aot_compile(module: torch.nn.Module, example_inputs: tuple[torch.Tensor, ...]):
+def aot_compile(module: torch.nn.Module, example_inputs: tuple[torch.Tensor, ...], cached: Path | None = None):
     """``module`` compiled ahead of time by AOTInductor for inputs shaped as ``example_inputs``;
     returns the package loader, called as ``loader.run([inputs]) -> [outputs]`` (the call of
-    ``AOTICompiledModel`` without its pytree (un)flattening, a few us per tensor)."""
+    ``AOTICompiledModel`` without its pytree (un)flattening, a few us per tensor).
+
+    ``cached``: the package's path on disk. Loaded from there when it exists; otherwise
+    compiled, then written there (atomically; an unwritable folder only skips the writing)."""
+    if cached is not None and cached.is_file():
+        return torch._inductor.aoti_load_package(str(cached)).loader
     with warnings.catch_warnings(), tempfile.TemporaryDirectory() as directory:
         warnings.simplefilter("ignore")
         program = torch.export.export(module, example_inputs, strict=False)
         package = torch._inductor.aoti_compile_and_package(program, package_path=str(Path(directory) / "graph.pt2"))
+        if cached is not None:
+            try:
+                cached.parent.mkdir(parents=True, exist_ok=True)
+                partial = cached.with_suffix(f".{os.getpid()}.partial")
+                shutil.copyfile(package, partial)
+                partial.replace(cached)
+            except OSError as error:
+                log.warning("compile backend: cannot cache the compiled step in %s (%s)", cached.parent, error)
         return torch._inductor.aoti_load_package(package).loader
+
+
+def compiled_cache_path(estimator: TrainedEstimator, trajectories: int, device: torch.device) -> Path:
+    """Where the compiled step of ``estimator`` for ``trajectories`` on ``device`` is cached:
+    ``$PHASE_RL_CACHE`` (default ``~/.cache/phase_rl``) ``/compiled/<key>.pt2``, the key a hash
+    of the weights and config, the torch version, the machine and the shape, so that a package
+    is only reused where it was built for."""
+    digest = hashlib.sha256()
+    for name, tensor in sorted(estimator.state_dict().items()):
+        digest.update(name.encode())
+        digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+    digest.update(repr((estimator.config, estimator.normaliser, estimator.rate)).encode())
+    digest.update(f"{torch.__version__}|{platform.machine()}|{platform.processor()}|{sys.version_info[:2]}".encode())
+    digest.update(f"{trajectories}|{device}".encode())
+    root = Path(os.environ.get("PHASE_RL_CACHE") or Path.home() / ".cache" / "phase_rl").expanduser()
+    return root / "compiled" / f"step-{digest.hexdigest()[:24]}.pt2"
 
 
 class CompiledStep(EagerStep):
@@ -224,8 +258,8 @@ class CompiledStep(EagerStep):
     The feature step, LSTM cell and extrapolation become a few fused C++ loops around three
     matrix products, called without Python or guards in between. Its state is one packed
     tensor (:class:`StateLayout`). The first call for a number of trajectories compiles
-    (10-30 s; inductor caches the work on disk for later processes); on a CPU it needs a C++
-    compiler.
+    (10-30 s) and caches the compiled package on disk (:func:`compiled_cache_path`), so that
+    later processes on the same machine load it instead; on a CPU it needs a C++ compiler.
     """
 
     def __init__(self, estimator: TrainedEstimator):
@@ -238,7 +272,8 @@ class CompiledStep(EagerStep):
         inputs = [calibrated.to(DTYPE), state]
         key = (state.shape[0], state.device)
         if key not in self._compiled:
-            self._compiled[key] = aot_compile(PackedStep(self.estimator, self.layout), tuple(inputs))
+            cached = compiled_cache_path(self.estimator, *key)
+            self._compiled[key] = aot_compile(PackedStep(self.estimator, self.layout), tuple(inputs), cached)
         phase, measured, state = self._compiled[key].run(inputs)
         return phase, measured, state
 

@@ -185,3 +185,27 @@ def test_env_with_full_chain_b256(benchmark):
     rate = 256 * 8 / benchmark.stats.stats.mean
     benchmark.extra_info["oscillator_steps_per_s"] = rate
     print(f"\nenv + full chain, B=256, M=8: {rate:.3g} oscillator-steps/s")
+
+
+def test_compiled_first_step_on_a_warm_cache(tmp_path, monkeypatch):
+    """Issue 29: with the compiled package cached on disk, the first step after a ``reset`` of a
+    new compile-backend estimator takes <= 1 s (instead of the 10-30 s of compiling); the
+    baseline is the cold first step of the same run, which compiles and fills the cache."""
+    import shutil
+    import time
+
+    if not (shutil.which("c++") or shutil.which("g++")):
+        pytest.skip("backend=compile needs a C++ compiler")
+    monkeypatch.setenv("PHASE_RL_CACHE", str(tmp_path))
+    sample = np.random.default_rng(0).normal(0.0, 0.1, (N, 3))
+
+    def first_step_seconds() -> float:
+        start = time.perf_counter()
+        estimator = OnlinePhaseEstimator.from_checkpoint(backend="compile")
+        estimator.reset(N)
+        estimator.step(sample)
+        return time.perf_counter() - start
+
+    cold, warm = first_step_seconds(), first_step_seconds()
+    print(f"\ncompile backend, {N} markers: first step {cold:.2f} s cold (compiles), {warm:.3f} s on the warm cache")
+    assert warm <= 1.0 and warm < cold
