@@ -299,7 +299,7 @@ class CompiledStep(EagerStep):
 def step_function(estimator: TrainedEstimator, backend: str = "torch") -> EagerStep:
     """:func:`estimator_step` of ``estimator``, run by ``backend``: ``torch`` (eager, any device),
     ``compile`` (compiled ahead of time by AOTInductor per number of trajectories, 10-30 s on
-    the first call; the fastest) or ``onnxruntime`` (the step exported to ONNX once, a few
+    the first call of a machine, then loaded from the disk cache; the fastest) or ``onnxruntime`` (the step exported to ONNX once, a few
     seconds; CPU). All have :class:`EagerStep`'s methods and give the same phases to float
     tolerance."""
     if backend == "torch":
