@@ -17,6 +17,7 @@ from pathlib import Path
 import scipy.stats
 import torch
 from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDictBase
 
 from phase_rl.factories import make_env
 from phase_rl.modules.qnet import load_agent
@@ -27,6 +28,7 @@ from phase_rl.evaluation.dqn_eval import (
     group_env_config,
     rollout,
     time_averaged_r,
+    trial_env_config,
     with_env,
 )
 
@@ -66,8 +68,7 @@ def group_rollouts(cfg: DictConfig, run: Run, group: str) -> dict:
     """The trials of ``group``'s agent (``cfg.trainer.dqn_eval``: trials, duration, seed), one
     rollout ``[trials, T]`` per arm of :func:`loop_arms`, on the same seeds."""
     ecfg = cfg.trainer.dqn_eval
-    env_cfg = OmegaConf.create(OmegaConf.to_container(group_env_config(cfg, group), resolve=True, enum_to_str=True))
-    env_cfg.episode_length_s = float(ecfg.duration_s)
+    env_cfg = trial_env_config(cfg, group, ecfg.duration_s)
     actor = load_agent(checkpoint_for(cfg, run, group), actions=env_cfg.actions)
     rollouts = {}
     for arm, chain in loop_arms(cfg).items():
@@ -83,10 +84,7 @@ def run_closed_loop(cfg: DictConfig, run: Run) -> None:
         rollouts = group_rollouts(cfg, run, group)
         r_true = time_averaged_r(rollouts["true_phase"])
         r_est = time_averaged_r(rollouts["estimated_phase"])
-        estimated = rollouts["estimated_phase"]["next"]
-        valid = estimated["phase_est_valid"]
-        error = circular_error(estimated["phase_est"].double(), estimated["phase"].double())
-        per_trial_error = torch.stack([error[i][valid[i]].mean() for i in range(error.shape[0])])
+        per_trial_error = trial_phase_errors(rollouts["estimated_phase"]["next"])
         true_summary, est_summary, error_summary = set_summary(r_true), set_summary(r_est), set_summary(per_trial_error)
         p_value = float(scipy.stats.ttest_ind(r_true.numpy(), r_est.numpy()).pvalue)
         paired = paired_difference(r_true, r_est)
@@ -115,6 +113,14 @@ def run_closed_loop(cfg: DictConfig, run: Run) -> None:
     print(table)
     for group, (rollouts, controlled) in traces.items():
         plot_closed_loop(rollouts, group, controlled, float(cfg.env.dt), run.path("figures", f"closed_loop_{group}.png"))
+
+
+def trial_phase_errors(estimated: TensorDictBase) -> torch.Tensor:
+    """The loop's phase error per trial ``[B]``: the circular error of ``phase_est`` against the
+    true ``phase`` of a rollout's ``"next"`` samples ``[B, T]``, averaged where ``phase_est_valid``."""
+    valid = estimated["phase_est_valid"]
+    error = circular_error(estimated["phase_est"].double(), estimated["phase"].double())
+    return torch.stack([error[i][valid[i]].mean() for i in range(error.shape[0])])
 
 
 def paired_difference(r_true: torch.Tensor, r_est: torch.Tensor, confidence: float = 0.95) -> dict[str, float]:

@@ -78,6 +78,13 @@ def group_env_config(cfg: DictConfig, group: str) -> DictConfig:
     return OmegaConf.merge(cfg.env, group_option("env", group, "trainer.dqn_eval.groups"))
 
 
+def trial_env_config(cfg: DictConfig, group: str, duration_s: float) -> DictConfig:
+    """A resolved copy of ``group``'s env config (:func:`group_env_config`) whose episodes last ``duration_s``."""
+    env_cfg = OmegaConf.create(OmegaConf.to_container(group_env_config(cfg, group), resolve=True, enum_to_str=True))
+    env_cfg.episode_length_s = float(duration_s)
+    return env_cfg
+
+
 def with_env(cfg: DictConfig, env_cfg: DictConfig) -> DictConfig:
     """A resolved copy of ``cfg`` with ``env_cfg`` as its env."""
     out = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True, enum_to_str=True))
@@ -104,8 +111,7 @@ def evaluate_agents(cfg: DictConfig, run: Run) -> dict:
     curves: dict = {}
     phase_key = "phase"
     for group in ecfg.groups:
-        env_cfg = OmegaConf.create(OmegaConf.to_container(group_env_config(cfg, group), resolve=True, enum_to_str=True))
-        env_cfg.episode_length_s = float(ecfg.duration_s)
+        env_cfg = trial_env_config(cfg, group, ecfg.duration_s)
         path = checkpoint_for(cfg, run, group)
         actor = load_agent(path, actions=env_cfg.actions, spec=Categorical(len(env_cfg.actions), device=device))
         actor = actor.to(device)  # checkpoints hold CPU weights

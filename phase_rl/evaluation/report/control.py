@@ -6,14 +6,14 @@ from __future__ import annotations
 import logging
 
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
 from phase_rl.evaluation.closed_loop import paired_difference
 from phase_rl.evaluation.controllers import baseline_env_config, baseline_policy
 from phase_rl.evaluation.dqn_eval import (
-    group_env_config,
     rollout,
     time_averaged_r,
+    trial_env_config,
     with_env,
 )
 from phase_rl.factories import make_env
@@ -33,12 +33,6 @@ def policy_r(cfg: DictConfig, env_cfg: DictConfig, policy, seeds: list[int], tri
         td = rollout(env, policy, duration_s, int(seed))
         out.append(time_averaged_r(td, others_only=others_only, controlled=int(env_cfg.controlled)))
     return torch.cat(out)
-
-
-def group_env(cfg: DictConfig, group: str, duration_s: float) -> DictConfig:
-    env_cfg = OmegaConf.create(OmegaConf.to_container(group_env_config(cfg, group), resolve=True, enum_to_str=True))
-    env_cfg.episode_length_s = float(duration_s)
-    return env_cfg
 
 
 def tune_phase_locking(cfg: DictConfig, env_cfg: DictConfig) -> dict:
@@ -62,7 +56,7 @@ def run_control(cfg: DictConfig) -> dict:
     seeds, trials, duration = list(lcfg.seeds), int(lcfg.trials), float(lcfg.duration_s)
     results = {}
     for group in cfg.trainer.report.groups:
-        env_cfg = group_env(cfg, group, duration)
+        env_cfg = trial_env_config(cfg, group, duration)
         tuning = tune_phase_locking(cfg, env_cfg)
         actor = load_agent(shipped_checkpoint(group), actions=env_cfg.actions)
         dqn = policy_r(cfg, env_cfg, actor, seeds, trials, duration)

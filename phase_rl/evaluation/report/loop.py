@@ -11,22 +11,23 @@ import scipy.stats
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from phase_rl.evaluation.closed_loop import PAPER, paired_difference, with_transforms
-from phase_rl.evaluation.dqn_eval import group_env_config, rollout, time_averaged_r
+from phase_rl.evaluation.closed_loop import (
+    PAPER,
+    paired_difference,
+    trial_phase_errors,
+    with_transforms,
+)
+from phase_rl.evaluation.dqn_eval import rollout, time_averaged_r, trial_env_config
 from phase_rl.factories import make_env
-from phase_rl.modules.qnet import load_agent, shipped_checkpoint
+from phase_rl.modules.qnet import SHIPPED_DIR, load_agent, shipped_checkpoint
 from phase_rl.run import Run
-from phase_rl.signal.circular import circular_error
 
 log = logging.getLogger("phase_rl")
-
-PACKAGED = Path(__file__).resolve().parents[2] / "checkpoints"
-
 
 def agent_path(name: str) -> Path:
     """A checkpoint path, or a name under phase_rl/checkpoints (``agents/group1_seed11.pt``)."""
     path = Path(name)
-    return path if path.is_absolute() or path.exists() else PACKAGED / name
+    return path if path.is_absolute() or path.exists() else SHIPPED_DIR / name
 
 
 def cell_config(cfg: DictConfig, run: Run, env_cfg: DictConfig, arm: str, motion: str, noise_mm: float,
@@ -49,16 +50,13 @@ def arm_trials(cfg: DictConfig, actor, seeds: list[int], trials: int, duration_s
         td = rollout(env, actor, duration_s, int(seed))
         r.append(time_averaged_r(td))
         if "phase_est" in td["next"].keys():
-            valid = td["next", "phase_est_valid"]
-            e = circular_error(td["next", "phase_est"].double(), td["next", "phase"].double())
-            error.append(torch.stack([e[i][valid[i]].mean() for i in range(trials)]))
+            error.append(trial_phase_errors(td["next"]))
     return {"r": torch.cat(r), "phase_error": torch.cat(error) if error else None}
 
 
 def agent_in_group(cfg: DictConfig, group: str, checkpoint: Path):
     """The group's env config (episodes of the loop's duration) and the agent of ``checkpoint``."""
-    env_cfg = OmegaConf.create(OmegaConf.to_container(group_env_config(cfg, group), resolve=True, enum_to_str=True))
-    env_cfg.episode_length_s = float(cfg.trainer.report.closed_loop.duration_s)
+    env_cfg = trial_env_config(cfg, group, cfg.trainer.report.closed_loop.duration_s)
     return env_cfg, load_agent(checkpoint, actions=env_cfg.actions)
 
 
@@ -105,7 +103,7 @@ def spread(agents: list[dict]) -> dict:
     out = {}
     for key in set.intersection(*(set(a["cells"]) for a in agents)):
         values = np.array([a["cells"][key]["difference"]["mean"] for a in agents])
-        out[key] = {"mean": float(values.mean()), "std": float(values.std()), "agents": int(len(values))}
+        out[key] = {"mean": float(values.mean()), "std": float(values.std()), "agents": len(values)}
     return out
 
 

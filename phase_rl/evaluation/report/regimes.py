@@ -9,7 +9,8 @@ from omegaconf import DictConfig
 
 from phase_rl.evaluation.closed_loop import paired_difference
 from phase_rl.evaluation.controllers import baseline_env_config, baseline_policy
-from phase_rl.evaluation.report.control import group_env, policy_r
+from phase_rl.evaluation.dqn_eval import trial_env_config
+from phase_rl.evaluation.report.control import policy_r
 from phase_rl.evaluation.report.loop import agent_path
 from phase_rl.modules.qnet import load_agent
 
@@ -21,7 +22,7 @@ SHIPPED_DIVISOR = 7  # the group files' per-edge coupling is K / 7
 
 def regime_env(cfg: DictConfig, group: str, regime: DictConfig, duration_s: float) -> DictConfig:
     """The group's env with the regime's adjacency and per-edge coupling K / divisor."""
-    env_cfg = group_env(cfg, group, duration_s)
+    env_cfg = trial_env_config(cfg, group, duration_s)
     total = float(env_cfg.coupling) * SHIPPED_DIVISOR  # K
     env_cfg.adjacency = str(regime.adjacency)
     env_cfg.coupling = total / float(regime.divisor)
