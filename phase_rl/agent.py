@@ -30,11 +30,9 @@ from __future__ import annotations
 
 import math
 import os
-import signal
 import socket
 import sys
 import tempfile
-import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -227,10 +225,6 @@ class Outputs:
 
 
 # --------------------------------------------------------------------------- the run
-
-
-class _Stop(Exception):
-    """SIGTERM: stop as Ctrl-C does."""
 
 
 @dataclass
@@ -499,7 +493,7 @@ def run(cfg: AgentConfig, stdin: TextIO | None = None, ready=None) -> str:
         else:
             session, reason = run_lsl(cfg, outputs, ready=ready)
         failed = False
-    except (KeyboardInterrupt, _Stop):
+    except (KeyboardInterrupt, cli.Stopped):
         failed = False
     finally:
         note = outputs.close(keep=not failed and session is not None)
@@ -508,19 +502,9 @@ def run(cfg: AgentConfig, stdin: TextIO | None = None, ready=None) -> str:
     return session.summary(reason) + (f"; {note}" if note else "")
 
 
-def _terminate(signum, frame):
-    raise _Stop()
-
-
 def main(argv: list[str] | None = None) -> int:
-    """:func:`phase_rl.cli.main`, the summary on stderr (stdout may be data), SIGTERM as Ctrl-C."""
-    in_main = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGTERM, _terminate) if in_main else None
-    try:
-        return cli.main(COMMAND, lambda args: run(parse(args)), argv, summary=sys.stderr)
-    finally:
-        if in_main:
-            signal.signal(signal.SIGTERM, previous)
+    """:func:`phase_rl.cli.main_until_stopped`: the summary on stderr (stdout may be data), SIGTERM as Ctrl-C."""
+    return cli.main_until_stopped(COMMAND, lambda args: run(parse(args)), argv)
 
 
 if __name__ == "__main__":

@@ -17,8 +17,10 @@ import difflib
 import importlib.util
 import os
 import re
+import signal
 import sys
 import tempfile
+import threading
 import types
 import typing
 from collections.abc import Callable, Sequence
@@ -245,6 +247,26 @@ def main(
     if wants_help(argv):
         return show(help_text(command))
     return run_command(run, argv, summary=summary)
+
+
+class Stopped(Exception):
+    """SIGTERM during a live command run by :func:`main_until_stopped`: stop as Ctrl-C does."""
+
+
+def _raise_stopped(signum, frame):
+    raise Stopped()
+
+
+def main_until_stopped(command: Command, run: Callable[[list[str]], str], argv: Sequence[str] | None = None) -> int:
+    """:func:`main` for a live command: its summary on stderr (stdout may carry data) and, in the
+    main thread, SIGTERM raised as :class:`Stopped` (``run`` handles it as it handles Ctrl-C)."""
+    in_main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _raise_stopped) if in_main else None
+    try:
+        return main(command, run, argv, summary=sys.stderr)
+    finally:
+        if in_main:
+            signal.signal(signal.SIGTERM, previous)
 
 
 def show(text: str) -> int:

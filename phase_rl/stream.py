@@ -30,10 +30,8 @@ from __future__ import annotations
 
 import math
 import os
-import signal
 import socket
 import sys
-import threading
 import time
 from dataclasses import dataclass, field
 from typing import TextIO
@@ -153,10 +151,6 @@ def _load(cfg: StreamConfig):
     )
 
 
-class _Stop(Exception):
-    """SIGTERM: stop as Ctrl-C does."""
-
-
 def _limits_reached(cfg: StreamConfig, stream: PhaseStream, started: float) -> str | None:
     if cfg.max_samples is not None and stream.samples >= cfg.max_samples:
         return f"max_samples={cfg.max_samples} reached"
@@ -231,7 +225,7 @@ def run_stdin(cfg: StreamConfig, stdin: TextIO, stdout: TextIO) -> str:
             os.dup2(devnull, stdout.fileno())
         except (OSError, ValueError):
             pass
-    except (KeyboardInterrupt, _Stop):
+    except (KeyboardInterrupt, cli.Stopped):
         reason = "interrupted"
     if stream is None:
         if reason != "end of input":
@@ -341,7 +335,7 @@ def run_lsl(cfg: StreamConfig, ready=None) -> str:
                     outlet.push_chunk(sample, timestamp)
                     stream.record_latency(time.perf_counter() - arrived)
             reason = _limits_reached(cfg, stream, started)
-    except (KeyboardInterrupt, _Stop):
+    except (KeyboardInterrupt, cli.Stopped):
         reason = "interrupted"
     finally:
         if outlet.have_consumers():
@@ -360,26 +354,16 @@ def run(cfg: StreamConfig, stdin: TextIO | None = None, stdout: TextIO | None = 
     return run_lsl(cfg)
 
 
-def _terminate(signum, frame):
-    raise _Stop()
-
-
 def _run_until_stopped(cfg: StreamConfig) -> str:
     try:
         return run(cfg)
-    except (KeyboardInterrupt, _Stop):
+    except (KeyboardInterrupt, cli.Stopped):
         return "stream: no samples; stopped: interrupted before the first sample"
 
 
 def main(argv: list[str] | None = None) -> int:
-    """:func:`phase_rl.cli.main`, with the summary on stderr (stdout is data) and SIGTERM as Ctrl-C."""
-    in_main = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGTERM, _terminate) if in_main else None
-    try:
-        return cli.main(COMMAND, lambda args: _run_until_stopped(parse(args)), argv, summary=sys.stderr)
-    finally:
-        if in_main:
-            signal.signal(signal.SIGTERM, previous)
+    """:func:`phase_rl.cli.main_until_stopped`: the summary on stderr (stdout is data), SIGTERM as Ctrl-C."""
+    return cli.main_until_stopped(COMMAND, lambda args: _run_until_stopped(parse(args)), argv)
 
 
 if __name__ == "__main__":
