@@ -20,22 +20,6 @@ GROUP = Path(__file__).resolve().parent / "data" / "coupled_group_7.csv"
 SAMPLES = 600
 
 
-@pytest.fixture(scope="module")
-def pylsl():
-    """pylsl, if a stream published here can be resolved here (skip otherwise)."""
-    pylsl = pytest.importorskip("pylsl")
-    try:
-        pylsl.util.set_config_content("[log]\nlevel = -3\n")
-    except Exception:  # noqa: BLE001 (older liblsl)
-        pass
-    name = f"probe_{uuid.uuid4().hex}"
-    outlet = pylsl.StreamOutlet(pylsl.StreamInfo(name, "Probe", 1, 0, pylsl.cf_float32, name))
-    if not pylsl.resolve_byprop("name", name, 1, 5.0):
-        pytest.skip("LSL streams cannot be resolved on this machine")
-    del outlet
-    return pylsl
-
-
 def group_outlet(pylsl, name: str, markers: list[str]):
     """A mocap bridge's outlet of the group: MoCap type, float64 metres, labels P1_X, P1_Y, ..."""
     info = pylsl.StreamInfo(name, "MoCap", 3 * len(markers), 100.0, pylsl.cf_double64, f"{name}_src")

@@ -184,22 +184,6 @@ def test_options_are_checked():
 # --------------------------------------------------------------------------- LSL
 
 
-@pytest.fixture(scope="module")
-def pylsl():
-    """pylsl, if a stream published here can be resolved here (skip otherwise)."""
-    pylsl = pytest.importorskip("pylsl")
-    try:
-        pylsl.util.set_config_content("[log]\nlevel = -3\n")  # quiet liblsl in this process
-    except Exception:  # noqa: BLE001 (older liblsl)
-        pass
-    name = f"probe_{uuid.uuid4().hex}"
-    outlet = pylsl.StreamOutlet(pylsl.StreamInfo(name, "Probe", 1, 0, pylsl.cf_float32, name))
-    if not pylsl.resolve_byprop("name", name, 1, 5.0):
-        pytest.skip("LSL streams cannot be resolved on this machine")
-    del outlet
-    return pylsl
-
-
 def mocap_outlet(pylsl, name, markers, unit="millimeters"):
     """An outlet like a mocap bridge's: MoCap type, float32 mm, labels MARKER_X/_Y/_Z."""
     info = pylsl.StreamInfo(name, "MoCap", 3 * len(markers), 100.0, pylsl.cf_float32, f"{name}_src")
