@@ -37,6 +37,15 @@ class SyntheticConfig:
     gap_trial_fraction: float = 0.3
     gap_s: list[float] = field(default_factory=lambda: [0.05, 0.5])
     sinusoidal_groups: list[int] = field(default_factory=list)  # groups (1-based) of near-sinusoidal, regular movers
+    # Wide-motion nuisances, each drawn per trajectory with its probability (0: off, the default;
+    # data=synthetic_wide turns them on). Seconds, factors; phase_rl/data/synthetic.py, "Wide motions".
+    turn_dwell_probability: float = 0.0  # the hand holds still at every turning point ...
+    turn_dwell_s: list[float] = field(default_factory=lambda: [0.1, 1.0])  # ... for this long (per trajectory)
+    stop_probability: float = 0.0  # the movement stops once, at a random point of a stroke ...
+    stop_s: list[float] = field(default_factory=lambda: [2.0, 5.0])  # ... for this long, then resumes
+    speed_change_probability: float = 0.0  # the tempo changes by a factor in speed_change (log-uniform) ...
+    speed_change: list[float] = field(default_factory=lambda: [0.6, 1.6])  # ... over a smooth ramp of 2-4 cycles
+    diagonal_probability: float = 0.0  # the movement axis at 45 deg between two lab axes, or along a body diagonal
 
 
 @dataclass

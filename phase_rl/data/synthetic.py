@@ -24,6 +24,16 @@ and the same qualitative features. Every trajectory is built from a latent phase
   amplitude jitter and tempo drift, are scaled by one factor ``U(0, 0.2)``: movements close
   to the pure, steady ellipse that the closed loop's motion synthesis draws (none in the
   default dataset).
+* **Wide motions** (all off by default; ``data=synthetic_wide`` turns them on), each with its
+  probability per trajectory: the hand **holds still at every turning point** for
+  ``turn_dwell_s`` (the latent phase stops there, beside the short dwell warp above); **stops**
+  once for ``stop_s`` at a random point of a stroke, then resumes; **changes tempo** by a factor
+  in ``speed_change`` (kept within ``frequency_hz``) over a smooth ramp of 2-4 cycles from a
+  random time; moves along a **diagonal axis** (45 deg between two lab axes, or a body
+  diagonal: two or three lab components of similar size). Their draws are the condition tags
+  of ``Trajectory.extra`` (``amplitude_mm_pp``, ``turn_dwell_s``, ``stops``, ``speed_change``,
+  ``speed_change_samples``, ``diagonal``, ``diagonal_axes``). ``amplitude_m`` is half the
+  peak-to-peak range: 20-450 mm peak to peak is ``[0.01, 0.225]``.
 * **Recording.** Slow drift of the movement centre, white sensor noise, a random 3-D
   rotation (PC1 sign convention of phase_rl.signal.calibration kept: the movement axis's
   largest component is positive) and position offset, occlusion gaps (NaN rows).
@@ -31,14 +41,16 @@ and the same qualitative features. Every trajectory is built from a latent phase
 Persistent traits are drawn once per participant (seeded by ``(seed, group, participant)``),
 session quantities (duration, group tempo drift) once per ``(group, condition, trial)`` and
 the rest once per trajectory, each from its own ``numpy.random.SeedSequence`` spawn key,
-so that changing the number of trials or groups does not reshuffle the others.
+so that changing the number of trials or groups does not reshuffle the others. The wide-motion
+nuisances have keys of their own (one per nuisance and trajectory): turning them on leaves
+every other draw, and with them off every dataset, bit-identical.
 """
 
 from __future__ import annotations
 
 import math
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.interpolate import CubicSpline
@@ -56,8 +68,12 @@ UNCOUPLED_CONDITIONS = ("blinded",)
 BURN_IN_S = 10.0
 SINUSOIDAL_SCALE = 0.2  # participants of cfg.sinusoidal_groups keep at most this share of their departures from a steady sinusoid
 _TWO_PI = 2.0 * math.pi
-# Spawn-key tags of the three seed levels.
-_PARTICIPANT, _SESSION, _TRAJECTORY = 1, 2, 3
+# Spawn-key tags of the three seed levels, and of the wide-motion nuisances of a trajectory
+# (_MOTION, one sub-key per nuisance: turning one on leaves every other draw unchanged).
+_PARTICIPANT, _SESSION, _TRAJECTORY, _MOTION = 1, 2, 3, 4
+_TURN_DWELL, _STOP, _SPEED_CHANGE, _DIAGONAL = 1, 2, 3, 4
+DIAGONAL_JITTER_DEG = 3.0  # spread of a diagonal movement axis around the exact diagonal
+SPEED_CHANGE_MARGIN = 0.2  # a change of tempo is by at least this share (where data.synthetic.speed_change allows)
 
 
 def _rng(seed: int, *key: int) -> np.random.Generator:
@@ -85,8 +101,14 @@ def _check(cfg: SyntheticConfig) -> None:
         if len(value) != 2 or not (low <= value[0] <= value[1]):
             raise PhaseRLError(f"data.synthetic.{key}: expected [low, high] with {low} <= low <= high, got {list(value)}")
 
-    for key in ("duration_s", "frequency_hz", "period_jitter", "amplitude_m", "noise_m", "centre_drift_m", "offset_m", "gap_s"):
+    for key in ("duration_s", "frequency_hz", "period_jitter", "amplitude_m", "noise_m", "centre_drift_m", "offset_m", "gap_s",
+                "turn_dwell_s", "stop_s", "speed_change"):
         pair(key)
+    for key in ("turn_dwell_probability", "stop_probability", "speed_change_probability", "diagonal_probability"):
+        if not 0.0 <= getattr(cfg, key) <= 1.0:
+            raise PhaseRLError(f"data.synthetic.{key}: must be in [0, 1], got {getattr(cfg, key)}")
+    if cfg.speed_change[0] <= 0:
+        raise PhaseRLError(f"data.synthetic.speed_change: factors must be positive, got {list(cfg.speed_change)}")
     if cfg.frequency_hz[0] <= 0:
         raise PhaseRLError(f"data.synthetic.frequency_hz: must be positive, got {list(cfg.frequency_hz)}")
     if cfg.amplitude_m[0] <= 0:
@@ -443,6 +465,157 @@ def _integrate(
 
 
 # ---------------------------------------------------------------------------------------
+# Wide motions: holds at the turning points, a stop, a change of tempo, a diagonal axis.
+
+
+@dataclass
+class _Motion:
+    """The wide-motion nuisances of one trajectory, each at its neutral value when it is off."""
+
+    turn_dwell_s: np.ndarray  # [R] hold at each successive turning point, seconds (empty: none)
+    stop_s: float = 0.0  # one stop of this long (0: none) ...
+    stop_at: float = 0.0  # ... at this fraction of the recording
+    speed_factor: float = 1.0  # the tempo after the change (1: none) ...
+    speed_start: float = 0.0  # ... whose ramp starts at this fraction of the recording ...
+    speed_ramp_cycles: float = 0.0  # ... and lasts this many cycles
+    diagonal_axes: str = ""  # "" or the lab axes the movement axis lies between ("xy", "xz", "yz", "xyz") ...
+    diagonal_axis: np.ndarray | None = None  # ... and that axis (unit)
+
+
+def _diagonal(rng: np.random.Generator) -> tuple[str, np.ndarray]:
+    """A movement axis at 45 deg between two lab axes (2/3 of draws) or along a body diagonal,
+    random signs, tilted by ``DIAGONAL_JITTER_DEG``: two or three lab components of similar size."""
+    names = ("xy", "xz", "yz", "xyz")
+    axes = names[int(rng.integers(0, 3))] if rng.uniform() < 2.0 / 3.0 else "xyz"
+    axis = np.zeros(3)
+    axis[["xyz".index(a) for a in axes]] = rng.choice([-1.0, 1.0], len(axes))
+    tilt = Rotation.from_rotvec(rng.normal(0.0, math.radians(DIAGONAL_JITTER_DEG), 3)).as_matrix()
+    axis = tilt @ (axis / np.linalg.norm(axis))
+    return axes, axis / np.linalg.norm(axis)
+
+
+def _speed_factor(rng: np.random.Generator, cfg: SyntheticConfig, frequency: float) -> float:
+    """A tempo factor log-uniform in ``cfg.speed_change`` but at least ``SPEED_CHANGE_MARGIN`` away
+    from 1 (where the range allows), inverted if the tempo ``frequency`` times it would leave
+    ``frequency_hz`` (then clipped to it)."""
+    low, high, margin = math.log(cfg.speed_change[0]), math.log(cfg.speed_change[1]), math.log1p(SPEED_CHANGE_MARGIN)
+    pieces = [(a, b) for a, b in ((low, min(high, -margin)), (max(low, margin), high)) if b > a] or [(low, high)]
+    ends = np.cumsum([b - a for a, b in pieces])
+    u = rng.uniform(0.0, ends[-1])
+    k = min(int(np.searchsorted(ends, u)), len(pieces) - 1)
+    factor = math.exp(pieces[k][1] - (ends[k] - u))
+    if not cfg.frequency_hz[0] <= frequency * factor <= cfg.frequency_hz[1]:
+        factor = float(np.clip(1.0 / factor, *cfg.speed_change))
+    return float(np.clip(factor, cfg.frequency_hz[0] / frequency, cfg.frequency_hz[1] / frequency))
+
+
+def _motion(cfg: SyntheticConfig, key: tuple[int, ...], frequency: float, samples: int) -> _Motion:
+    """The nuisances of trajectory ``key`` (base tempo ``frequency`` Hz, ``samples`` long), each
+    from its own generator ``(seed, _MOTION, nuisance, *key)``; whether one applies is its first
+    draw, so a trajectory's values do not depend on the probabilities."""
+    def rng(nuisance: int) -> np.random.Generator:
+        return _rng(cfg.seed, _MOTION, nuisance, *key)
+
+    motion = _Motion(turn_dwell_s=np.zeros(0))
+    r = rng(_TURN_DWELL)
+    if r.uniform() < cfg.turn_dwell_probability:
+        reversals = 2 * _max_cycles(cfg, samples)  # each hold at most a stroke's duration (half a period)
+        dwell = r.uniform(*cfg.turn_dwell_s) * r.uniform(0.8, 1.2, reversals)
+        motion.turn_dwell_s = np.minimum(dwell, 0.5 / frequency)
+    r = rng(_STOP)
+    if r.uniform() < cfg.stop_probability:
+        motion.stop_s, motion.stop_at = float(r.uniform(*cfg.stop_s)), float(r.uniform(0.15, 0.7))
+    r = rng(_SPEED_CHANGE)
+    if r.uniform() < cfg.speed_change_probability:
+        motion.speed_factor = _speed_factor(r, cfg, frequency)
+        motion.speed_start, motion.speed_ramp_cycles = float(r.uniform(0.2, 0.6)), float(r.uniform(2.0, 4.0))
+    r = rng(_DIAGONAL)
+    if r.uniform() < cfg.diagonal_probability:
+        motion.diagonal_axes, motion.diagonal_axis = _diagonal(r)
+    return motion
+
+
+def _turning_phases(shape: _Shape) -> np.ndarray:
+    """The latent phases in [0, 2 pi) of the outward (maximum) and return (minimum) turning points."""
+    phi = np.linspace(0.0, _TWO_PI, 4096, endpoint=False)
+    primary = shape.primary(shape.stroke_phase(phi))
+    return phi[[int(np.argmax(primary)), int(np.argmin(primary))]]
+
+
+def _sped(phase: np.ndarray, start: int, ramp: float, factor: float) -> np.ndarray:
+    """``phase [T]`` with its increments times a factor that ramps (smoothstep) from 1 at sample
+    ``start`` to ``factor`` ``ramp`` samples later."""
+    u = np.clip((np.arange(1, len(phase)) - start) / max(ramp, 1.0), 0.0, 1.0)
+    speed = 1.0 + (factor - 1.0) * u * u * (3.0 - 2.0 * u)
+    return phase[0] + np.concatenate([[0.0], np.cumsum(np.diff(phase) * speed)])
+
+
+def _held(n: int, at: np.ndarray, extra: np.ndarray) -> np.ndarray:
+    """Source sample of each of ``n`` samples when sample ``at[k]`` is held ``extra[k]`` samples
+    longer (everything after it comes later; cut at ``n``)."""
+    repeats = np.ones(n, dtype=np.int64)
+    np.add.at(repeats, at, extra)
+    return np.repeat(np.arange(n), repeats)[:n]
+
+
+def _turn_samples(phase: np.ndarray, count: int, shape: _Shape) -> np.ndarray:
+    """The first sample at or past each of the first ``count`` turning points of ``phase [T]``."""
+    cycles = _TWO_PI * np.arange(math.floor(phase[0] / _TWO_PI), math.ceil(phase[-1] / _TWO_PI) + 1)
+    turns = np.sort((_turning_phases(shape)[None, :] + cycles[:, None]).ravel())
+    return np.searchsorted(phase, turns[(turns > phase[0]) & (turns < phase[-1])][:count])
+
+
+def _turn_holds(phase: np.ndarray, dwell_s: np.ndarray, shape: _Shape, rate: float) -> np.ndarray:
+    """Source sample of each sample of ``phase [T]`` held at its successive turning points for
+    ``dwell_s`` seconds each."""
+    at = _turn_samples(phase, len(dwell_s), shape)
+    return _held(len(phase), at, np.round(dwell_s[: len(at)] * rate).astype(np.int64))
+
+
+def _moved(phase: np.ndarray, motion: _Motion, shape: _Shape, rate: float) -> tuple[np.ndarray, dict]:
+    """The latent phase ``[T]`` with the motion's change of tempo, holds at the turning points and
+    stop (the phase stays put: the hand is still), and the condition tags of ``Trajectory.extra``;
+    sample ranges are ``[start, length]`` in the final recording. Every nuisance off: ``phase``."""
+    n = len(phase)
+    tags = {"turn_dwell_s": float(motion.turn_dwell_s.mean()) if len(motion.turn_dwell_s) else 0.0, "stops": [],
+            "speed_change": motion.speed_factor, "speed_change_samples": [], "diagonal": bool(motion.diagonal_axes),
+            "diagonal_axes": motion.diagonal_axes}
+    if not (motion.speed_factor != 1.0 or len(motion.turn_dwell_s) or motion.stop_s):
+        return phase, tags
+    ramp_ends = []
+    if motion.speed_factor != 1.0:  # its start a fraction of what the holds leave in the recording
+        seen = _turn_holds(phase, motion.turn_dwell_s, shape, rate)[-1] + 1 if len(motion.turn_dwell_s) else n
+        start = int(motion.speed_start * seen)
+        ramp = motion.speed_ramp_cycles * _TWO_PI * (n - 1) / (phase[-1] - phase[0])
+        phase = _sped(phase, start, ramp, motion.speed_factor)
+        ramp_ends = [start, min(int(start + ramp), n - 1)]
+    source = _turn_holds(phase, motion.turn_dwell_s, shape, rate) if len(motion.turn_dwell_s) else np.arange(n)
+    if motion.stop_s:  # at a fraction of the final recording, wherever the stroke is then
+        stop, length = int(motion.stop_at * n), int(round(motion.stop_s * rate))
+        source = source[_held(n, np.array([stop]), np.array([length]))]
+        tags["stops"] = [[stop, min(length + 1, n - stop)]]
+    if ramp_ends and ramp_ends[0] <= source[-1]:
+        first, last = (int(np.searchsorted(source, s)) for s in ramp_ends)
+        tags["speed_change_samples"] = [first, last - first]
+    elif ramp_ends:  # pushed out of the recording by the holds
+        tags["speed_change"] = 1.0
+    if len(motion.turn_dwell_s):
+        held = np.bincount(source, minlength=n) - 1
+        tags["turn_dwell_s"] = float(held[_turn_samples(phase, len(motion.turn_dwell_s), shape)].mean()) / rate
+    return phase[source], tags
+
+
+def _aligned(rotation: np.ndarray, axis: np.ndarray) -> np.ndarray:
+    """``rotation`` turned by the smallest rotation that takes its first column (the movement
+    axis) onto ``axis`` or ``-axis``, whichever is nearer (the sign is the recording's convention)."""
+    a = rotation[:, 0]
+    b = axis if a @ axis >= 0 else -axis
+    v, c = np.cross(a, b), float(a @ b)
+    cross = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    return (np.eye(3) + cross + cross @ cross / (1.0 + c)) @ rotation
+
+
+# ---------------------------------------------------------------------------------------
 # Positions.
 
 
@@ -615,6 +788,10 @@ def _trajectory(cfg: SyntheticConfig, part: _Participant, draw: _TrialDraw, sess
     participant, condition, trial), 0-based but the condition's name."""
     g, p, name, t = key
     rate = float(cfg.rate)
+    motion = _motion(cfg, (g, p, _condition_key(name), t), draw.frequency, len(phase))
+    phase, tags = _moved(phase, motion, draw.shape, rate)
+    if motion.diagonal_axis is not None:
+        draw = replace(draw, rotation=_aligned(draw.rotation, motion.diagonal_axis))
     positions, axis, share, drift_m, gaps = _positions(cfg, part, draw, phase)
     seconds = (session.samples - 1) / rate
     extra = {
@@ -622,6 +799,7 @@ def _trajectory(cfg: SyntheticConfig, part: _Participant, draw: _TrialDraw, sess
         "frequency_hz": float((phase[-1] - phase[0]) / (_TWO_PI * seconds)),
         "base_frequency_hz": float(base_omega.mean() / _TWO_PI),
         "amplitude_m": draw.amplitude,
+        "amplitude_mm_pp": 2000.0 * draw.amplitude,  # amplitude_m is half the peak-to-peak range
         "period_jitter": part.period_jitter,
         "harmonics": [draw.shape.h2, draw.shape.h3],
         "stroke_asymmetry": draw.shape.asym * 2.0 / math.pi,
@@ -634,6 +812,7 @@ def _trajectory(cfg: SyntheticConfig, part: _Participant, draw: _TrialDraw, sess
         "coupled": session.coupled,
         "coupling": float(coupling),
         "gaps": [[s, n] for s, n in gaps],
+        **tags,
     }
     return Trajectory(
         positions=positions,
