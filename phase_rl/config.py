@@ -17,6 +17,7 @@ from omegaconf import DictConfig, OmegaConf
 from phase_rl.conf import CONF_DIR  # (the package's Hydra config directory, re-exported)
 from phase_rl.data.config import DataConfig
 from phase_rl.envs.config import KuramotoEnvConfig
+from phase_rl.evaluation.config import ConditionBudgetConfig
 from phase_rl.errors import PhaseRLError
 from phase_rl.modules.config import EstimatorConfig
 from phase_rl.trainers.config import TrainerConfig
@@ -33,6 +34,7 @@ class Stage(StrEnum):
     closed_loop = "closed_loop"
     gap_eval = "gap_eval"
     error_budget = "error_budget"
+    condition_budget = "condition_budget"
     agent_replay = "agent_replay"
     report = "report"
 
@@ -53,6 +55,7 @@ class Config:
     env: KuramotoEnvConfig = field(default_factory=KuramotoEnvConfig)
     transforms: TransformsConfig = field(default_factory=TransformsConfig)
     trainer: TrainerConfig = field(default_factory=TrainerConfig)
+    condition_budget: ConditionBudgetConfig = field(default_factory=ConditionBudgetConfig)
 
 
 ConfigStore.instance().store(name="base_config", node=Config)

@@ -35,6 +35,7 @@ STAGES = {
     "closed_loop": "phase_rl.evaluation.closed_loop:run_closed_loop",
     "gap_eval": "phase_rl.evaluation.gaps:evaluate_gaps",
     "error_budget": "phase_rl.evaluation.error_budget:evaluate_error_budget",
+    "condition_budget": "phase_rl.evaluation.condition_budget:evaluate_condition_budget",
     "agent_replay": "phase_rl.evaluation.agent_replay:run_agent_replay",
     "report": "phase_rl.evaluation.report:run_report",
 }

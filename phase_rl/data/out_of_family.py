@@ -12,7 +12,9 @@ there is no latent phase. A trial is a sequence of point-to-point **minimum-jerk
 * white sensor noise of ``noise_m`` (1–2 mm), a random 3-D orientation and position.
 
 The phase has no closed form: the labels are the offline PCA + Hilbert phase, as for every
-set. Used only as a test set (docs/protocol.md, set ``ood``); never trained on.
+set. ``Trajectory.extra`` holds the draws as condition tags (``amplitude_mm_pp``,
+``frequency_hz``, ``turn_dwell_s``: the trial's mean dwell, ``hesitations``: their count,
+``axis``: the stroke's direction in the lab). Used only as a test set (docs/protocol.md, set ``ood``); never trained on.
 """
 
 from __future__ import annotations
@@ -96,10 +98,27 @@ def _axis_position(segments: list[tuple[float, float, float]], times: np.ndarray
     return begin + (end - begin) * minimum_jerk(s)
 
 
+def _condition_tags(segments: list[tuple[float, float, float]], duration_s: float) -> dict:
+    """What the trial's strokes drew, within its ``duration_s``: the mean dwell at the turning
+    points (s) and the number of hesitations (pauses between them)."""
+    tags, total, dwells, hesitations = {}, 0.0, [], 0
+    for duration, start, end in segments:
+        if total >= duration_s:
+            break
+        if start == end:
+            dwells += [duration] if abs(start) == 1.0 else []
+            hesitations += abs(start) != 1.0
+        total += duration
+    tags["turn_dwell_s"] = float(np.mean(dwells)) if dwells else 0.0
+    tags["hesitations"] = int(hesitations)
+    return tags
+
+
 def _trial(cfg: OutOfFamilyConfig, mover: _Mover, p: int, trial: int) -> Trajectory:
     rng = np.random.default_rng([cfg.seed, 2, p, trial])
     times = np.arange(int(round(cfg.duration_s * cfg.rate))) / cfg.rate
-    along = _axis_position(_segments(cfg, mover, rng), times)
+    segments = _segments(cfg, mover, rng)
+    along = _axis_position(segments, times)
     amplitude = mover.amplitude * (1.0 + cfg.amplitude_drift * _slow_wave(rng, times))
     wobble = math.radians(cfg.wobble_deg) * _slow_wave(rng, times)
     x = amplitude * along
@@ -109,7 +128,9 @@ def _trial(cfg: OutOfFamilyConfig, mover: _Mover, p: int, trial: int) -> Traject
     return Trajectory(positions=positions, rate=cfg.rate, group=1, participant=p + 1, condition="ood",
                       trial=trial + 1, source="out_of_family", marker="hand",
                       extra={"frequency_hz": mover.frequency, "amplitude_m": mover.amplitude,
-                             "stroke_ratio": mover.ratio, "dwell_s": mover.dwell})
+                             "amplitude_mm_pp": 2000.0 * mover.amplitude,  # amplitude_m: half peak to peak
+                             "stroke_ratio": mover.ratio, "dwell_s": mover.dwell, "axis": mover.rotation[:, 0].tolist(),
+                             **_condition_tags(segments, cfg.duration_s)})
 
 
 def generate_out_of_family(cfg: OutOfFamilyConfig | None = None) -> list[Trajectory]:

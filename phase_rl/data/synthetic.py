@@ -379,6 +379,7 @@ class _TrialDraw:
     noise: float
     dwell_fraction: float
     rng: np.random.Generator  # the trajectory's generator, for the remaining draws
+    diagonal_axis: np.ndarray | None = None  # the lab axis the movement's principal axis is turned onto (wide motions)
 
 
 def _max_cycles(cfg: SyntheticConfig, samples: int) -> int:
@@ -600,15 +601,18 @@ def _moved(phase: np.ndarray, motion: _Motion, shape: _Shape, rate: float) -> tu
     elif ramp_ends:  # pushed out of the recording by the holds
         tags["speed_change"] = 1.0
     if len(motion.turn_dwell_s):
-        held = np.bincount(source, minlength=n) - 1
-        tags["turn_dwell_s"] = float(held[_turn_samples(phase, len(motion.turn_dwell_s), shape)].mean()) / rate
+        turns = _turn_samples(phase, len(motion.turn_dwell_s), shape)
+        turns = turns[turns < source[-1]]  # those the recording reaches
+        held = np.bincount(source, minlength=n)[turns] - 1
+        tags["turn_dwell_s"] = float(held.mean()) / rate if len(held) else 0.0
     return phase[source], tags
 
 
-def _aligned(rotation: np.ndarray, axis: np.ndarray) -> np.ndarray:
-    """``rotation`` turned by the smallest rotation that takes its first column (the movement
-    axis) onto ``axis`` or ``-axis``, whichever is nearer (the sign is the recording's convention)."""
-    a = rotation[:, 0]
+def _aligned(rotation: np.ndarray, direction: np.ndarray, axis: np.ndarray) -> np.ndarray:
+    """``rotation`` turned by the smallest rotation that takes the unit ``direction`` (the movement's
+    principal axis in the lab) onto ``axis`` or ``-axis``, whichever is nearer (the sign is the
+    recording's convention)."""
+    a = direction
     b = axis if a @ axis >= 0 else -axis
     v, c = np.cross(a, b), float(a @ b)
     cross = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
@@ -697,6 +701,8 @@ def _positions(cfg: SyntheticConfig, part: _Participant, draw: _TrialDraw, phase
     # (-R, a reflection: the mirror image of a plausible movement is one too, e.g. the other hand).
     rotation = draw.rotation
     centred = local - local.mean(0)
+    if draw.diagonal_axis is not None:  # the movement's principal axis onto the drawn diagonal
+        rotation = _aligned(rotation, rotation @ np.linalg.eigh(centred.T @ centred)[1][:, -1], draw.diagonal_axis)
     pc1 = np.linalg.eigh(centred.T @ centred)[1][:, -1] @ rotation.T
     pc1 = pc1 * np.sign(pc1[np.argmax(np.abs(pc1))])
     if pc1 @ rotation[:, 0] < 0:
@@ -791,7 +797,7 @@ def _trajectory(cfg: SyntheticConfig, part: _Participant, draw: _TrialDraw, sess
     motion = _motion(cfg, (g, p, _condition_key(name), t), draw.frequency, len(phase))
     phase, tags = _moved(phase, motion, draw.shape, rate)
     if motion.diagonal_axis is not None:
-        draw = replace(draw, rotation=_aligned(draw.rotation, motion.diagonal_axis))
+        draw = replace(draw, diagonal_axis=motion.diagonal_axis)
     positions, axis, share, drift_m, gaps = _positions(cfg, part, draw, phase)
     seconds = (session.samples - 1) / rate
     extra = {
