@@ -30,16 +30,15 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tensordict import TensorDict
 
 from phase_rl.envs.kuramoto import KuramotoEnv
 from phase_rl.errors import PhaseRLError
 from phase_rl.evaluation.controllers import PhaseLockingController
 from phase_rl.modules.qnet import load_agent, read_checkpoint, shipped_checkpoint
 from phase_rl.serving.inputs import RATE_TOLERANCE, PhaseStream
-from phase_rl.signal.circular import order_parameter, wrap
-from phase_rl.signal.motion import ellipse_from_phase, reference_parameters
-from phase_rl.transforms.sync_observation import sync_observation
+from phase_rl.signal.circular import order_parameter_numpy, wrap_numpy
+from phase_rl.signal.motion import ellipse_from_phase_numpy, reference_parameters
+from phase_rl.transforms.sync_observation import sync_observation_numpy
 
 #: The output columns, in this order (docs/agent.md).
 COLUMNS = ("t", "agent_phase", "agent_frequency", "agent_x", "agent_y", "agent_z", "r", "r_without_agent", "measured")
@@ -121,7 +120,8 @@ class AgentController:
 
     ``step(phases [n], measured [n])`` at the estimator's rate, which must be the trained env's
     1 / dt. ``warn(sample, message)`` is told when participants leave or come back and when the
-    agent falls back to, or leaves, its default frequency.
+    agent falls back to, or leaves, its default frequency. Per sample it works on numpy arrays and
+    floats; torch runs only the Q-network (on decision samples) and the coupled agent's integrator.
     """
 
     def __init__(self, trained: TrainedAgent, participants: int, settings: AgentSettings,
@@ -137,7 +137,7 @@ class AgentController:
         self.env = agent_env(trained, self.n, frequency, coupled=settings.policy == "kuramoto")
         self.default_frequency = float(frequency)
         self.lost_after = max(1, round(settings.lost_after_s / self.env.dt))
-        self._actions = torch.tensor(self.env.action_values, dtype=torch.float64)
+        self._actions = np.asarray(self.env.action_values, dtype=np.float64)
         self._qnet = load_agent(trained.path, actions=self.env.action_values).module[0].module if settings.policy == "dqn" else None
         self._locking = PhaseLockingController(self.env.action_values, -1, self.env.dt, gain=settings.phase_locking_gain,
                                                tau_s=settings.phase_locking_tau_s) if settings.policy == "phase_locking" else None
@@ -161,51 +161,53 @@ class AgentController:
         starting = not self.started and bool(has_phase.all())
         self.started = self.started or starting
         present = has_phase & (self.unmeasured <= self.lost_after)
-        if self.started and not starting:
-            for i in np.flatnonzero(present != self.present):
-                seconds = self.settings.lost_after_s
-                self.warn(self.sample, f"participant {self.names[i]} "
-                          + ("is back" if present[i] else f"lost (not measured for {seconds:g} s): leaves r and the observation"))
-        if not np.array_equal(present, self.present):
+        changed = present != self.present
+        if changed.any():
             self._locked_for = 0
+            if self.started and not starting:
+                for i in np.flatnonzero(changed):
+                    seconds = self.settings.lost_after_s
+                    self.warn(self.sample, f"participant {self.names[i]} " + (
+                        "is back" if present[i] else f"lost (not measured for {seconds:g} s): leaves r and the observation"))
         self.present = present
-        following = self.started and int(present.sum()) >= self.settings.min_participants
+        count = int(np.count_nonzero(present))
+        following = self.started and count >= self.settings.min_participants
         if following != self._following and self.started:
             self.warn(self.sample, "following the group" if following else
-                      f"group lost ({int(present.sum())} of {self.n} present, fewer than min_participants="
+                      f"group lost ({count} of {self.n} present, fewer than min_participants="
                       f"{self.settings.min_participants}): the agent moves at the default frequency {self.default_frequency:g} rad/s")
         if not following:
             self.omega = self.default_frequency
         self._following = following
         return following
 
-    def _decide(self, phases: torch.Tensor) -> None:
-        """The policy's frequency change (on decision samples; the phase locking sees every sample)."""
+    def _decide(self, group: np.ndarray) -> None:
+        """The policy's frequency change on the present participants' phases and the agent's
+        (on decision samples; the phase locking sees every sample)."""
         decision = self.sample % self.env.samples_per_decision == 0
         index = None
         if self._locking is not None:
-            td = TensorDict({"phase": phases[None], "omega": torch.full_like(phases, self.omega)[None],
-                             "sample": torch.tensor([[self._locked_for]])}, batch_size=[1])
-            index = int(self._locking(td)["action"][0])
+            index = self._locking.act(group, self.omega, restart=self._locked_for == 0)
         elif self._qnet is not None and decision:
-            omega = torch.full_like(phases, self.omega)
-            with torch.no_grad():  # the QValueActor's greedy action: argmax of the network's Q-values
-                index = int(self._qnet(sync_observation(phases, omega, -1).float()).argmax(-1))
+            observation = sync_observation_numpy(group, np.full_like(group, self.omega), -1).astype(np.float32)
+            with torch.inference_mode():  # the QValueActor's greedy action: argmax of the network's Q-values
+                index = int(self._qnet(torch.from_numpy(observation)).argmax(-1))
         if decision and index is not None:
-            self.omega = float((self.omega + self._actions[index]).clamp(self.env.omega_min, self.env.omega_max))
+            self.omega = min(max(self.omega + float(self._actions[index]), self.env.omega_min), self.env.omega_max)
             self.decisions += 1
 
     def step(self, phases: np.ndarray, measured: np.ndarray) -> AgentSample:
         """The agent at this sample, then its oscillator advanced by one sample of ``env.dt``."""
-        following = self._presence(np.asarray(phases, dtype=np.float64), np.asarray(measured, dtype=bool))
-        present = torch.as_tensor(np.asarray(phases, dtype=np.float64)[self.present])
-        group = torch.cat([present, torch.tensor([self.phase], dtype=torch.float64)])
+        phases, measured = np.asarray(phases, dtype=np.float64), np.asarray(measured, dtype=bool)
+        following = self._presence(phases, measured)
+        present = phases[self.present]
+        group = np.append(present, self.phase)
         if following:
             self._decide(group)
-        r = float(order_parameter(group)) if len(present) else math.nan
-        r_without = float(order_parameter(present)) if len(present) else math.nan
+        r = float(order_parameter_numpy(group)) if len(present) else math.nan
+        r_without = float(order_parameter_numpy(present)) if len(present) else math.nan
         out = AgentSample(self.phase, self.omega, r, r_without, int(np.count_nonzero(measured)), not following)
-        self._advance(np.asarray(phases, dtype=np.float64))
+        self._advance(phases)
         self.sample += 1
         self._locked_for += 1
         return out
@@ -215,13 +217,13 @@ class AgentController:
         integrator gives its agent row), the env's integrator for ``policy=kuramoto``, with the
         participants' phases held over the sample (an absent one is put at θ_a: no pull)."""
         if not self.env.agent_coupled:
-            self.phase = float(wrap(torch.tensor(self.phase + self.env.dt * self.omega, dtype=torch.float64)))
+            self.phase = wrap_numpy(self.phase + self.env.dt * self.omega)
             return
         others = np.where(self.present, phases, self.phase)
         phase = torch.as_tensor(np.insert(others, self.env.controlled, self.phase))
         omega = torch.zeros_like(phase)
         omega[self.env.controlled] = self.omega
-        self.phase = float(wrap(self.env.integrate(phase[None], omega[None])[0, self.env.controlled]))
+        self.phase = wrap_numpy(float(self.env.integrate(phase[None], omega[None])[0, self.env.controlled]))
 
 
 class ModelRateResampler:
@@ -282,8 +284,8 @@ class AgentLoop:
         self.controller = AgentController(trained, stream.n, settings, lambda sample, text: self.warn(self.last_time, text),
                                           names=stream.layout.markers)
         self._buffer: list[np.ndarray] | None = []
-        self.beta = torch.tensor([settings.amplitude_m or FALLBACK_AMPLITUDE_M, 0.0, 0.0], dtype=torch.float64)
-        self.centre = torch.tensor(settings.centre_m, dtype=torch.float64)
+        self.beta = np.array([settings.amplitude_m or FALLBACK_AMPLITUDE_M, 0.0, 0.0], dtype=np.float64)
+        self.centre = np.array(settings.centre_m, dtype=np.float64)
         self.last: AgentSample | None = None
 
     def _match_amplitude(self, position: np.ndarray) -> None:
@@ -294,7 +296,7 @@ class AgentLoop:
             buffers = torch.as_tensor(np.stack(self._buffer, 1))  # [n, l, 3]
             betas = [reference_parameters(b)[1] for b in buffers if torch.isfinite(b).all(-1).sum() >= 2]
             if betas:
-                self.beta = torch.stack(betas).mean(0)
+                self.beta = torch.stack(betas).mean(0).numpy()
                 self.warn(self.last_time, f"agent amplitude matched to the group: {float(self.beta[0]):.3f} m")
             self._buffer = None
 
@@ -308,7 +310,7 @@ class AgentLoop:
             self.last = self.controller.step(phases, measured)
         if self.last is None:  # an input above the estimator's rate starts on a tick: never here
             raise PhaseRLError("no estimator sample yet")
-        phase = float(wrap(torch.tensor(self.last.phase + self.last.frequency * self.resampler.offset_s())))
-        xyz = ellipse_from_phase(torch.tensor(phase, dtype=torch.float64), self.centre, self.beta).numpy()
         last = self.last
+        phase = wrap_numpy(last.phase + last.frequency * self.resampler.offset_s())
+        xyz = ellipse_from_phase_numpy(phase, self.centre, self.beta)
         return np.array([t, phase, last.frequency, *xyz, last.r, last.r_without_agent, last.measured], dtype=np.float64)

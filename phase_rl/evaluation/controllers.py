@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
@@ -17,8 +18,8 @@ from tensordict.nn import TensorDictModuleBase
 
 from phase_rl.envs.kuramoto import build_adjacency, zero_action_index
 from phase_rl.errors import PhaseRLError
-from phase_rl.signal.circular import wrap
-from phase_rl.transforms.sync_observation import sync_state
+from phase_rl.signal.circular import wrap, wrap_numpy
+from phase_rl.transforms.sync_observation import sync_state, sync_state_numpy
 
 BASELINES = ("no_agent", "fixed", "kuramoto", "phase_locking")
 
@@ -46,6 +47,9 @@ class PhaseLockingController(TensorDictModuleBase):
     of ψ = arg mean_j exp(jθ_j)), and arg q the agent's lead over that mean field. On each
     decision it takes the action Δω closest to ω_a* − ω_a. It reads ``phase_key``, so it
     runs on true or estimated phases alike. Its Ω̂ restarts where ``sample`` is 0.
+
+    :meth:`act` is the same rule for one group of numpy phases, without a TensorDict (the live
+    agent calls it on every sample); it keeps its own Ω̂, apart from ``forward``'s.
     """
 
     def __init__(self, actions: Sequence[float], controlled: int, dt: float, *, gain: float = 2.0,
@@ -55,16 +59,19 @@ class PhaseLockingController(TensorDictModuleBase):
         self.out_keys = ["action"]
         self.phase_key = phase_key
         self.register_buffer("actions", torch.tensor([float(a) for a in actions]))
+        self._action_values = self.actions.double().numpy()  # act's: forward's cast of the float32 buffer
         self.controlled = int(controlled)
         self.dt = float(dt)
         self.gain = float(gain)
         self.alpha = min(1.0, self.dt / float(tau_s))
         self._psi: torch.Tensor | None = None
         self._omega_hat: torch.Tensor | None = None
+        self._group: tuple[float, float] | None = None  # act's (ψ, Ω̂)
 
     def reset(self) -> None:
         self._psi = None
         self._omega_hat = None
+        self._group = None
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         phase = tensordict.get(self.phase_key)
@@ -87,6 +94,23 @@ class PhaseLockingController(TensorDictModuleBase):
         actions = self.actions.to(delta.device, delta.dtype)
         tensordict.set("action", (actions - delta).abs().argmin(-1))
         return tensordict
+
+    def act(self, phase: np.ndarray, omega_a: float, restart: bool) -> int:
+        """The action index of ``forward`` for one group: phases ``[M]`` (float64), the agent's
+        ω_a, and whether Ω̂ restarts (``sample`` 0)."""
+        a = self.controlled % len(phase)
+        others = np.concatenate([phase[:a], phase[a + 1 :]])
+        psi = float(np.arctan2(np.sin(others).sum() / len(others), np.cos(others).sum() / len(others)))
+        if self._group is None:
+            omega_hat = omega_a
+        else:
+            previous_psi, previous_hat = self._group
+            rate = wrap_numpy(psi - previous_psi) / self.dt
+            omega_hat = omega_a if restart else previous_hat + self.alpha * (rate - previous_hat)
+        self._group = (psi, omega_hat)
+        lead = float(sync_state_numpy(phase, a)[0])
+        delta = omega_hat - self.gain * lead - omega_a
+        return int(np.abs(self._action_values - delta).argmin())
 
 
 def baseline_env_config(env_cfg: DictConfig, baseline: str) -> DictConfig:

@@ -14,6 +14,7 @@ generator's stroke shapes driven by the oscillators' phases.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from phase_rl.signal.calibration import Calibration
@@ -35,6 +36,16 @@ def ellipse_from_phase(phase: torch.Tensor, alpha: torch.Tensor, beta: torch.Ten
     return torch.stack(
         [alpha[0] + beta[0] * torch.cos(phase), alpha[1] + beta[1] * torch.sin(phase), alpha[2].expand_as(phase)], -1
     )
+
+
+def ellipse_from_phase_numpy(phase: np.ndarray | float, alpha: np.ndarray, beta: np.ndarray) -> np.ndarray:
+    """:func:`ellipse_from_phase` for numpy arrays and floats (the live agent's per-sample path)."""
+    phase = np.asarray(phase)
+    positions = np.empty((*phase.shape, 3), dtype=np.result_type(phase, alpha, beta))
+    positions[..., 0] = alpha[0] + beta[0] * np.cos(phase)
+    positions[..., 1] = alpha[1] + beta[1] * np.sin(phase)
+    positions[..., 2] = alpha[2]
+    return positions
 
 
 def stroke_from_phase(phase: torch.Tensor, alpha: torch.Tensor, beta: torch.Tensor, waveform: torch.Tensor) -> torch.Tensor:

@@ -10,6 +10,7 @@ own phase, and only the others' are estimated; docs/decisions/036-known-agent-ph
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Composite, Unbounded
@@ -38,6 +39,30 @@ def sync_observation(phase: torch.Tensor, omega: torch.Tensor, controlled: int,
     angle, modulus = sync_state(phase, controlled)
     agent_omega = omega[..., controlled % omega.shape[-1]]
     return torch.stack([angle, 1.0 - modulus, agent_omega.to(angle.dtype)], dim=-1)
+
+
+def sync_state_numpy(phase: np.ndarray, controlled: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`sync_state` for numpy arrays (the live agent's per-sample path; ``sum / (M - 1)`` is
+    the mean, without ``ndarray.mean``'s overhead)."""
+    m = phase.shape[-1]
+    a = controlled % m
+    others = np.concatenate([phase[..., :a], phase[..., a + 1 :]], -1)
+    mean_cos, mean_sin = np.cos(others).sum(-1) / (m - 1), np.sin(others).sum(-1) / (m - 1)
+    cos_a, sin_a = np.cos(phase[..., a]), np.sin(phase[..., a])
+    real = cos_a * mean_cos + sin_a * mean_sin
+    imag = sin_a * mean_cos - cos_a * mean_sin
+    return np.arctan2(imag, real), np.sqrt(mean_cos**2 + mean_sin**2)
+
+
+def sync_observation_numpy(phase: np.ndarray, omega: np.ndarray, controlled: int,
+                           agent_phase: np.ndarray | None = None) -> np.ndarray:
+    """:func:`sync_observation` for numpy arrays (the live agent's per-sample path)."""
+    if agent_phase is not None:
+        a = controlled % phase.shape[-1]
+        phase = np.concatenate([phase[..., :a], agent_phase[..., a : a + 1].astype(phase.dtype), phase[..., a + 1 :]], -1)
+    angle, modulus = sync_state_numpy(phase, controlled)
+    agent_omega = omega[..., controlled % omega.shape[-1]]
+    return np.stack([angle, 1.0 - modulus, agent_omega.astype(angle.dtype)], -1)
 
 
 class SyncObservation(Transform):
