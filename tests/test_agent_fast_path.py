@@ -13,13 +13,28 @@ import torch
 from tensordict import TensorDict
 
 from phase_rl.data.recordings import list_markers, read_recording
-from phase_rl.evaluation.agent_loop import AgentController, AgentLoop, AgentSettings, TrainedAgent
+from phase_rl.evaluation.agent_loop import (
+    AgentController,
+    AgentLoop,
+    AgentSettings,
+    TrainedAgent,
+)
 from phase_rl.evaluation.controllers import PhaseLockingController
 from phase_rl.serving.inputs import PhaseStream, channel_layout
 from phase_rl.serving.online import OnlinePhaseEstimator
-from phase_rl.signal.circular import order_parameter, order_parameter_numpy, wrap, wrap_numpy
+from phase_rl.signal.circular import (
+    order_parameter,
+    order_parameter_numpy,
+    wrap,
+    wrap_numpy,
+)
 from phase_rl.signal.motion import ellipse_from_phase, ellipse_from_phase_numpy
-from phase_rl.transforms.sync_observation import sync_observation, sync_observation_numpy, sync_state, sync_state_numpy
+from phase_rl.transforms.sync_observation import (
+    sync_observation,
+    sync_observation_numpy,
+    sync_state,
+    sync_state_numpy,
+)
 
 GROUP = Path(__file__).resolve().parent / "data" / "coupled_group_7.csv"
 
@@ -72,8 +87,7 @@ def test_phase_locking_act_gives_the_tensordict_forwards_actions():
     phases = drifting_group(400, 6, seed=3)
     omega = 4.0 + 0.5 * np.sin(np.arange(400) / 40.0)
     restart = np.arange(400) % 150 == 0
-    by_forward, by_act = PhaseLockingController(actions, -1, 0.01, gain=3.0, tau_s=0.3), \
-        PhaseLockingController(actions, -1, 0.01, gain=3.0, tau_s=0.3)
+    by_forward, by_act = (PhaseLockingController(actions, -1, 0.01, gain=3.0, tau_s=0.3) for _ in range(2))
     chosen = []
     for phase, w, fresh in zip(phases, omega, restart):
         td = TensorDict({"phase": torch.from_numpy(phase)[None], "omega": torch.full((1, 6), w, dtype=torch.float64),
