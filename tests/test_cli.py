@@ -1,6 +1,7 @@
 """The entry points as a user runs them: configs, errors, run directories."""
 
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -81,9 +82,8 @@ def test_ci_smoke_runs_end_to_end(tmp_path):
     results = json.loads((tmp_path / "results.json").read_text())
     assert np.isfinite(results["val_error_mean"]) and np.isfinite(results["test_error_mean"])
     assert set(results["buffer_errors"]) == {"20", "200"}
-    for entry in results["buffer_details"].values():  # trajectories turned by pi, counted apart
-        assert 0 <= entry["off_by_pi"] <= entry["lstm"]["n"] and np.isfinite(entry["lstm_others"])
-        assert entry["off_by_pi"] > 0 or abs(entry["lstm_others"] - entry["lstm"]["mean"]) < 1e-9
+    for entry in results["buffer_details"].values():  # trajectories in the reversed orientation, counted
+        assert 0 <= entry["reversed"] <= entry["lstm"]["n"] and entry["lstm"]["mean"] <= math.pi / 2
     assert (tmp_path / "config.yaml").is_file() and (tmp_path / "checkpoints" / "estimator.pt").is_file()
     assert (tmp_path / "figures" / "phase_estimate.png").is_file()
     for stage in results["stages"]:

@@ -10,7 +10,6 @@ buffer length is scored on the same samples (``EvaluationConfig.score_from_s`` t
 from __future__ import annotations
 
 import logging
-import math
 from pathlib import Path
 
 import torch
@@ -22,7 +21,7 @@ from phase_rl.modules.lstm import TrainedEstimator
 from phase_rl.run import Run
 from phase_rl.serving.step import calibrate, estimate_offline, stream_phases
 from phase_rl.signal.baselines import estimate_baseline
-from phase_rl.signal.circular import circular_error, per_trajectory_error, set_summary
+from phase_rl.signal.circular import circular_error, orientation_free_error, set_summary
 
 log = logging.getLogger("phase_rl")
 
@@ -30,10 +29,11 @@ PAPER = {"val": 0.078, "test": 0.158, "buffer_20": 0.178}
 FIGURE_SECONDS = 10.0
 
 
-def score(phases: torch.Tensor, batch: LabelledBatch, mask: torch.Tensor) -> tuple[dict, torch.Tensor]:
-    """Summary (mean, std, n) over trajectories and the per-trajectory errors ``[N]``."""
-    per_trajectory = per_trajectory_error(circular_error(phases.double(), batch.labels), mask)
-    return set_summary(per_trajectory), per_trajectory
+def score(phases: torch.Tensor, batch: LabelledBatch, mask: torch.Tensor) -> tuple[dict, torch.Tensor, torch.Tensor]:
+    """Summary (mean, std, n) over trajectories, the per-trajectory errors ``[N]`` (each in the
+    orientation the estimator chose: :func:`orientation_free_error`) and where it is reversed ``[N]``."""
+    per_trajectory, reversed_ = orientation_free_error(phases.double(), batch.labels, mask)
+    return set_summary(per_trajectory), per_trajectory, reversed_
 
 
 def checkpoint_to_evaluate(cfg: DictConfig, run: Run) -> str | None:
@@ -56,11 +56,11 @@ def evaluate_estimator(cfg: DictConfig, run: Run) -> None:
         mask = batch.scoring_mask(eval_cfg.score_from_s, eval_cfg.score_edge_s)
         calibrated, frame = calibrate(batch.positions, None)  # shared by the LSTM and the baselines
         phases, _ = stream_phases(estimator, calibrated, frame)
-        summary, per_trajectory = score(phases, batch, mask)
+        summary, _, _ = score(phases, batch, mask)
         results[f"{name}_error_mean"], results[f"{name}_error_std"] = summary["mean"], summary["std"]
         results["sets"][name] = {"lstm": summary, "n_trajectories": len(splits[name])}
         for baseline in eval_cfg.baselines:
-            base_summary, _ = score(estimate_baseline(baseline, calibrated, rate), batch, mask)
+            base_summary, _, _ = score(estimate_baseline(baseline, calibrated, rate), batch, mask)
             results["baselines"].setdefault(baseline, {})[name] = base_summary["mean"]
             results["sets"][name][baseline] = base_summary
         log.info("%s: LSTM %.4f +- %.4f rad over %d trajectories", name, summary["mean"], summary["std"], summary["n"])
@@ -72,20 +72,18 @@ def evaluate_estimator(cfg: DictConfig, run: Run) -> None:
     mask = batch.scoring_mask(eval_cfg.score_from_s, eval_cfg.score_edge_s)
     for samples in eval_cfg.buffer_samples:
         phases, _ = estimate_offline(estimator, batch.positions, samples)
-        summary, per_trajectory = score(phases, batch, mask)
-        # a buffer that fits the axis with the other sign than the labels' convention (a tie of
-        # two lab components) puts a whole trajectory at pi: counted apart from the error
-        reversed_axis = per_trajectory > math.pi / 2
-        others = float(per_trajectory[~reversed_axis].mean())
+        # a buffer may fit the axis with the other sign than the labels' convention (a tie of two
+        # lab components): scored in the orientation the estimator chose, and counted
+        summary, _, reversed_axis = score(phases, batch, mask)
         calibrated, _ = calibrate(batch.positions, samples)
-        portrait, _ = score(estimate_baseline("phase_portrait", calibrated, rate), batch, mask)
+        portrait, _, _ = score(estimate_baseline("phase_portrait", calibrated, rate), batch, mask)
         results["buffer_errors"][str(samples)] = summary["mean"]
         results.setdefault("buffer_details", {})[str(samples)] = {
             "seconds": samples / rate, "lstm": summary, "phase_portrait": portrait,
-            "off_by_pi": int(reversed_axis.sum()), "lstm_others": others,
+            "reversed": int(reversed_axis.sum()),
         }
-        log.info("buffer l=%d (%.2f s): LSTM %.4f (%d trajectories off by pi, %.4f on the others), phase portrait %.4f",
-                 samples, samples / rate, summary["mean"], int(reversed_axis.sum()), others, portrait["mean"])
+        log.info("buffer l=%d (%.2f s): LSTM %.4f (%d trajectories in the reversed orientation), phase portrait %.4f",
+                 samples, samples / rate, summary["mean"], int(reversed_axis.sum()), portrait["mean"])
     results["buffer_set"] = sweep_set
     run.record(results)
     table = results_table(results)
@@ -103,12 +101,12 @@ def results_table(results: dict) -> str:
         cells = [f"{entry['lstm']['mean']:.4f} ± {entry['lstm']['std']:.4f}"]
         cells += [f"{entry[b]['mean']:.4f} ± {entry[b]['std']:.4f}" for b in results["baselines"]]
         lines.append(f"| {name} | {PAPER[name]:.3f} | " + " | ".join(cells) + f" | {best} |")
-    lines += ["", "| buffer l (samples) | seconds | phase_rl LSTM | trajectories off by π | LSTM on the others | phase portrait |",
-              "| --- | --- | --- | --- | --- | --- |"]
+    lines += ["", "| buffer l (samples) | seconds | phase_rl LSTM | trajectories in the reversed orientation | phase portrait |",
+              "| --- | --- | --- | --- | --- |"]
     for samples, entry in results.get("buffer_details", {}).items():
         lines.append(
             f"| {samples} | {entry['seconds']:.2f} | {entry['lstm']['mean']:.4f} ± {entry['lstm']['std']:.4f} "
-            f"| {entry['off_by_pi']} | {entry['lstm_others']:.4f} | {entry['phase_portrait']['mean']:.4f} |"
+            f"| {entry['reversed']} | {entry['phase_portrait']['mean']:.4f} |"
         )
     return "\n".join(lines) + "\n"
 

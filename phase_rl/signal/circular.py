@@ -40,6 +40,23 @@ def per_trajectory_error(error: torch.Tensor, mask: torch.Tensor) -> torch.Tenso
     return torch.where(count > 0, total / count.clamp(min=1), torch.full_like(total, float("nan")))
 
 
+def orientation_free_error(estimate: torch.Tensor, target: torch.Tensor,
+                           mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean circular error per trajectory ``[...]`` of ``estimate [..., T]`` against ``target``
+    or ``target + pi``, whichever is lower over the samples of ``mask``, and where it is the
+    latter (``reversed [...]``).
+
+    The sign of a movement's principal direction is a convention (the labels': its largest lab
+    component positive) that is a coin toss for a diagonal axis; an estimator may fix it either
+    way, once (docs/decisions/044-orientation-fixed-once.md), and is scored in the orientation it
+    chose: one choice per trajectory, never per sample.
+    """
+    straight = per_trajectory_error(circular_error(estimate, target), mask)
+    turned = per_trajectory_error(circular_error(estimate, target + math.pi), mask)
+    reversed_ = turned < straight
+    return torch.where(reversed_, turned, straight), reversed_
+
+
 def set_summary(per_trajectory: torch.Tensor) -> dict[str, float]:
     """Mean ± std (population std, as the paper) over trajectories, ignoring NaN rows."""
     values = per_trajectory[torch.isfinite(per_trajectory)].double()

@@ -12,8 +12,9 @@ Two scalings (``FeatureConfig.scale``):
 * ``"adaptive"`` — phase_rl's default, causal adaptive calibration on top of the buffer's:
   a running centre (two cascaded exponential averages, time constant ``time_constant_s``,
   so little of the oscillation leaks into it), a running principal axis (exponential
-  covariance, one power-iteration step per sample, oriented as :func:`orient_running_axis`
-  says), and running RMS amplitudes of position and of velocity.
+  covariance, one power-iteration step per sample, which never flips its sign: the
+  orientation is the calibration's, chosen once, before the first output), and running RMS
+  amplitudes of position and of velocity.
   Position and velocity are expressed in the running frame (axis on +x) and divided by
   their amplitudes, like a phase portrait. This makes the features invariant to a
   person's amplitude and frequency, and removes centre drift and the centre and axis
@@ -156,26 +157,6 @@ def _evidence(calibration_samples, shape, dtype, device) -> torch.Tensor:
         return torch.full(shape, UNCALIBRATED_EVIDENCE, dtype=dtype, device=device)
     samples = torch.as_tensor(calibration_samples, dtype=dtype, device=device)
     return samples.clamp(min=MIN_EVIDENCE).expand(shape).clone()
-
-
-SIGN_MARGIN = 0.1  # lab components closer than this are a tie: the running axis keeps its sign
-
-
-def orient_running_axis(axis: torch.Tensor, frame: torch.Tensor) -> torch.Tensor:
-    """Sign of the running axis ``[..., 3]`` (calibrated frame), with hysteresis.
-
-    The labels' convention (largest lab-frame component positive) decides where it is
-    decisive: a short buffer that fitted the axis backwards is corrected once the running
-    axis is known. Where the two largest lab components are within ``SIGN_MARGIN`` the
-    convention is a coin toss, so the axis keeps the sign it has (the power iteration never
-    flips it), instead of flipping back and forth.
-    """
-    lab = (frame.transpose(-1, -2) @ axis.unsqueeze(-1)).squeeze(-1)
-    top = lab.abs().topk(2, dim=-1).values
-    decisive = (top[..., 0] - top[..., 1]) > SIGN_MARGIN
-    largest = lab.gather(-1, lab.abs().argmax(-1, keepdim=True))[..., 0]
-    flip = decisive & (largest < 0)
-    return torch.where(flip.unsqueeze(-1), -axis, axis)
 
 
 def running_centre(state: FeatureState, rate: float, config: FeatureConfig, with_half_cycle: bool = True) -> torch.Tensor:
@@ -527,7 +508,7 @@ def _in_running_frame(state: FeatureState, new_state: FeatureState, offset: torc
     outer = offset.unsqueeze(-1) * offset.unsqueeze(-2)
     covariance = state.covariance + seen_w.unsqueeze(-1) * (outer - state.covariance)
     axis = (covariance @ state.axis.unsqueeze(-1)).squeeze(-1)
-    axis = orient_running_axis(axis / axis.norm(dim=-1, keepdim=True), state.frame)
+    axis = axis / axis.norm(dim=-1, keepdim=True)  # C is positive semi-definite: never flips the sign
     new_state.covariance, new_state.axis = covariance, axis
     to_running = rotation_onto_x(axis)
     return (to_running @ feature_offset.unsqueeze(-1)).squeeze(-1), (to_running @ velocity.unsqueeze(-1)).squeeze(-1)

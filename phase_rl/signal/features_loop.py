@@ -12,8 +12,8 @@ the first whole cycle, run through :func:`feature_step` itself for those samples
 (:func:`_reference_prefix`), and the loop takes over from its state.
 
 The loop computes in float64 where the step computes in float32 (DTYPE), so the features
-differ by rounding (~1e-6 relative); the discrete decisions (the half cycles' crossings, the
-axis' sign) can only differ where a value ties with its threshold to that precision.
+differ by rounding (~1e-6 relative); the discrete decisions (the half cycles' crossings)
+can only differ where a value ties with its threshold to that precision.
 """
 
 from __future__ import annotations
@@ -30,7 +30,6 @@ from phase_rl.signal.features import (
     FEATURE_DIM,
     HALF_CYCLE_BUFFER_S,
     HARMONIC_BUFFER_S,
-    SIGN_MARGIN,
     FeatureState,
     feature_step,
 )
@@ -184,19 +183,13 @@ class _Loop:
             self.last_half, self.half = last_half, [h + open_ * e for h, e in zip(half, here)]
 
     def _running_frame(self, offset: list, seen_w: float) -> list:
-        """The covariance and the axis updated (one power-iteration step, oriented as
-        :func:`orient_running_axis`); returns the rotation onto the running axis."""
+        """The covariance and the axis updated (one power-iteration step, which keeps the axis'
+        sign); returns the rotation onto the running axis."""
         cov = self.covariance
         self.covariance = [[cov[i][j] + seen_w * (offset[i] * offset[j] - cov[i][j]) for j in range(3)] for i in range(3)]
         axis = _apply(self.covariance, self.axis)
         norm = math.sqrt(_dot(axis, axis))
-        axis = [a / norm for a in axis]
-        lab = [sum(self.frame[k][i] * axis[k] for k in range(3)) for i in range(3)]
-        magnitudes = sorted((abs(v) for v in lab), reverse=True)
-        largest = max(lab, key=abs)
-        if magnitudes[0] - magnitudes[1] > SIGN_MARGIN and largest < 0:
-            axis = [-a for a in axis]
-        self.axis = axis
+        self.axis = axis = [a / norm for a in axis]
         return _rotation_onto_x(axis)
 
 

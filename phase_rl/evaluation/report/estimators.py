@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import itertools
 import logging
-import math
 
 import numpy as np
 import torch
@@ -19,7 +18,7 @@ from phase_rl.evaluation.statistics import cluster_bootstrap
 from phase_rl.modules.lstm import TrainedEstimator
 from phase_rl.serving.step import calibrate, estimate_offline, stream_phases
 from phase_rl.signal.baselines import estimate_baseline
-from phase_rl.signal.circular import circular_error, per_trajectory_error, set_summary
+from phase_rl.signal.circular import orientation_free_error, set_summary
 
 log = logging.getLogger("phase_rl")
 
@@ -64,8 +63,10 @@ class ScoredSet:
         self.clusters = participants(trajectories)
 
     def errors(self, phases: torch.Tensor) -> np.ndarray:
-        """Mean circular error per trajectory ``[N]``."""
-        return per_trajectory_error(circular_error(phases.double(), self.batch.labels), self.mask).numpy()
+        """Mean circular error per trajectory ``[N]``, in the orientation the method chose
+        (docs/protocol.md, section 3); ``self.reversed`` says where that is the reversed one."""
+        errors, self.reversed = orientation_free_error(phases.double(), self.batch.labels, self.mask)
+        return errors.numpy()
 
     def baseline_errors(self, name: str, parameters: dict) -> np.ndarray:
         return self.errors(estimate_baseline(name, self.calibrated, self.rate, **parameters))
@@ -106,24 +107,23 @@ def score_set(scored: ScoredSet, estimator: TrainedEstimator, tuned: dict, resam
 def buffer_rows(trajectories: list[Trajectory], estimator: TrainedEstimator, portrait: dict, ecfg: DictConfig,
                 edge_s: float) -> dict:
     """The LSTM and the tuned phase portrait calibrated on the first l samples, every l scored on
-    the same samples; trajectories whose axis came out reversed (error > pi/2) counted apart."""
+    the same samples; trajectories scored in the reversed orientation counted."""
     scored = ScoredSet(trajectories, float(ecfg.buffer_score_from_s), edge_s)
     rows = {}
     for samples in ecfg.buffer_samples:
         lstm = scored.errors(estimate_offline(estimator, scored.batch.positions, int(samples))[0])
+        reversed_axis = scored.reversed.numpy()
         calibrated, _ = calibrate(scored.batch.positions, int(samples))
         calibrated[:, : int(samples) - 1] = float("nan")  # the buffer's samples, withheld as from the LSTM
         phase_portrait = scored.errors(estimate_baseline("phase_portrait", calibrated, scored.rate, **portrait))
-        reversed_axis = lstm > math.pi / 2
         rows[str(samples)] = {
             "seconds": int(samples) / scored.rate, "lstm": float(np.nanmean(lstm)),
             "lstm_participants": cluster_bootstrap(lstm, scored.clusters, int(ecfg.resamples)),
-            "off_by_pi": int(reversed_axis.sum()),
-            "lstm_others": float(np.nanmean(lstm[~reversed_axis])) if (~reversed_axis).any() else float("nan"),
+            "reversed": int(reversed_axis.sum()),
             "phase_portrait": float(np.nanmean(phase_portrait)),
         }
         log.info("buffer l=%d: LSTM %.4f (%d reversed), phase portrait %.4f", samples, rows[str(samples)]["lstm"],
-                 rows[str(samples)]["off_by_pi"], rows[str(samples)]["phase_portrait"])
+                 rows[str(samples)]["reversed"], rows[str(samples)]["phase_portrait"])
     return rows
 
 
@@ -171,12 +171,12 @@ def estimator_tables(results: dict) -> str:
         cells = [_interval(entry["lstm_minus"][m]) + (" *" if entry["lstm_minus"][m]["significant"] else "")
                  for m in methods[1:]]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    lines += ["", "| l (samples) | l (s) | paper | LSTM | LSTM, participants (95 % CI) | reversed axis | LSTM on the others "
-              "| phase portrait (tuned) |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines += ["", "| l (samples) | l (s) | paper | LSTM | LSTM, participants (95 % CI) | reversed orientation "
+              "| phase portrait (tuned) |", "| --- | --- | --- | --- | --- | --- | --- |"]
     for samples, row in results["buffers"].items():
         paper = f"{PAPER_BUFFER[int(samples)]:.3f}" if int(samples) in PAPER_BUFFER else "—"
         lines.append(f"| {samples} | {row['seconds']:g} | {paper} | {row['lstm']:.4f} | {_interval(row['lstm_participants'])} "
-                     f"| {row['off_by_pi']} | {row['lstm_others']:.4f} | {row['phase_portrait']:.4f} |")
+                     f"| {row['reversed']} | {row['phase_portrait']:.4f} |")
     return "\n".join(lines) + "\n"
 
 
