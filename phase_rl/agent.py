@@ -42,10 +42,10 @@ from typing import TextIO
 from phase_rl import cli
 from phase_rl.cli import option
 from phase_rl.errors import PhaseRLError
+from phase_rl.serving import BACKENDS
 
 SOURCES = ("file", "lsl", "stdin")
 POLICIES = ("dqn", "fixed", "kuramoto", "phase_locking")  # phase_rl.evaluation.agent_loop.POLICIES (checked there too)
-BACKENDS = ("torch", "compile", "onnxruntime")
 CHUNK = 256  # LSL samples pulled at most at once
 LINGER_S = 0.25  # the outlet stays this long after the last sample, for its consumers
 
@@ -102,7 +102,7 @@ class AgentConfig:
     duration_s: float | None = option(None, "stop after this many seconds")
     header: bool = option(True, "CSV: write the header line first")
     threads: int = option(1, "torch threads")
-    backend: str = option("torch", "the estimator's backend: torch, compile or onnxruntime (docs/export.md)")
+    backend: str = option("auto", "the estimator's backend: auto (compile where a C++ compiler is present, else torch), torch, compile or onnxruntime (docs/export.md)")
     lsl: AgentLslOptions = field(default_factory=AgentLslOptions)
 
 

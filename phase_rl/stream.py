@@ -41,6 +41,7 @@ import numpy as np
 from phase_rl import cli
 from phase_rl.cli import option
 from phase_rl.errors import PhaseRLError
+from phase_rl.serving import BACKENDS
 from phase_rl.serving.inputs import (
     Layout,
     PhaseStream,
@@ -93,11 +94,10 @@ class StreamConfig:
     duration_s: float | None = option(None, "stop after this many seconds")
     header: bool = option(True, "stdin: write a header line first")
     threads: int = option(1, "torch threads (one is fastest for one sample at a time)")
-    backend: str = option("torch", "torch, compile or onnxruntime: the same step, compiled or exported (docs/export.md)")
+    backend: str = option("auto", "auto (compile where a C++ compiler is present, else torch), torch, compile or onnxruntime: the same step, compiled or exported (docs/export.md)")
     lsl: LslOptions = field(default_factory=LslOptions)
 
 
-BACKENDS = ("torch", "compile", "onnxruntime")
 
 COMMAND = cli.Command(
     "stream",

@@ -143,7 +143,7 @@ def test_bad_input_is_one_line(capsys, tmp_path):
 
 def test_file_replay_writes_the_columns(tmp_path, capsys):
     output = tmp_path / "agent.csv"
-    assert agent.main(["source=file", f"input={GROUP}", f"output={output}", "max_samples=260"]) == 0
+    assert agent.main(["source=file", f"input={GROUP}", f"output={output}", "max_samples=260", "backend=torch"]) == 0
     err = capsys.readouterr().err
     assert "agent: 260 samples x 7 participants" in err and "trained with M = 8, here M = 8" in err
     with output.open() as handle:

@@ -177,7 +177,7 @@ def test_the_loop_rows_are_the_torch_synthesis_of_the_agents_phase(trained):
     upsampled = np.stack([[np.interp(fine, np.arange(120) / 100.0, positions[:, k, a]) for a in range(3)]
                           for k in range(len(markers))]).transpose(2, 0, 1)
     layout = channel_layout("test", 3 * len(markers), [f"{m}_{a}" for m in markers for a in "XYZ"], ["m"] * 3 * len(markers))
-    stream = PhaseStream(OnlinePhaseEstimator.from_checkpoint(calibration_samples=20), layout)
+    stream = PhaseStream(OnlinePhaseEstimator.from_checkpoint(calibration_samples=20, backend="torch"), layout)
     loop = AgentLoop(stream, trained, AgentSettings(policy="dqn", amplitude_m=None, centre_m=(0.1, -0.2, 1.0)), 250.0)
     offsets = set()
     for k, position in enumerate(upsampled):

@@ -45,7 +45,7 @@ def test_lsl_loopback_equals_the_file_replay(pylsl, tmp_path):
     live_csv, file_csv = tmp_path / "lsl.csv", tmp_path / "file.csv"
     process = subprocess.Popen(
         [sys.executable, "-m", "phase_rl.agent", "source=lsl", f"lsl.name={name}", "lsl.timeout_s=60",
-         f"max_samples={SAMPLES}", f"output={live_csv}"],
+         f"max_samples={SAMPLES}", f"output={live_csv}", "backend=torch"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     try:
@@ -68,7 +68,7 @@ def test_lsl_loopback_equals_the_file_replay(pylsl, tmp_path):
         process.kill()
     assert process.returncode == 0, stderr
     assert f"stopped: max_samples={SAMPLES} reached" in stderr.strip().splitlines()[-1]
-    assert agent.main(["source=file", f"input={GROUP}", f"max_samples={SAMPLES}", f"output={file_csv}"]) == 0
+    assert agent.main(["source=file", f"input={GROUP}", f"max_samples={SAMPLES}", f"output={file_csv}", "backend=torch"]) == 0
     live, replayed = rows(live_csv), rows(file_csv)
     assert live[0] == replayed[0] == list(agent.session_columns())
     assert [r[1:] for r in live[1:]] == [r[1:] for r in replayed[1:]]  # every column but t, to the digit

@@ -45,7 +45,7 @@ def test_all_markers_of_a_folder_are_the_streaming_step(study, tmp_path, capsys)
     table = np.genfromtxt(out / "trial1.csv", delimiter=",", names=True)
     assert table.dtype.names == ("t", *(f"{kind}_{m}" for m in MARKERS for kind in ("phase", "valid")))
 
-    online = OnlinePhaseEstimator.from_checkpoint(calibration_samples=100)
+    online = OnlinePhaseEstimator.from_checkpoint(calibration_samples=100, backend="torch")
     online.reset(len(MARKERS))
     positions = np.stack([read_recording(NEXUS, marker=m).positions for m in MARKERS], 1)
     for t, sample in enumerate(positions):

@@ -18,12 +18,14 @@ TOLERANCE = 1e-5  # rad
 
 
 def markers(seconds: float, rate: float = 100.0) -> np.ndarray:
-    """Three moving markers ``[T, 3, 3]`` (other frequencies, amplitudes and axes), with gaps:
+    """Three moving markers and a near-still one (0.5 mm against 1 mm of noise) ``[T, 4, 3]``
+    (other frequencies, amplitudes and axes), with gaps:
     a short one, one longer than the whole cycle's CYCLE_GAP_S, one sample, one at the end."""
     positions = np.stack([
         oscillation(seconds, rate, frequency=0.8, seed=1),
         oscillation(seconds, rate, frequency=1.3, amplitude=0.03, seed=2, axis=(0.1, 0.9, 0.2)),
         oscillation(seconds, rate, frequency=0.5, amplitude=0.25, seed=3, axis=(0.7, -0.7, 0.1)),
+        oscillation(seconds, rate, frequency=0.7, amplitude=0.0005, seed=4, axis=(0.0, 0.2, 1.0)),  # near-still
     ], 1)
     at = lambda seconds: int(seconds * rate)
     positions[at(2.6): at(2.75), 0] = np.nan
@@ -55,7 +57,7 @@ def test_estimate_equals_the_streaming_step(estimator, samples):
     """Several markers at once, through gaps, after a long buffer and after a short one (whose
     first-cycle options the fast path runs through the step itself)."""
     positions = markers(seconds=4.0)
-    online = OnlinePhaseEstimator(estimator, calibration_samples=samples)
+    online = OnlinePhaseEstimator(estimator, calibration_samples=samples, backend="torch")
     reference, reference_measured = stepped(online, positions)
     fast = online.estimate(positions)
     assert fast.shape == positions.shape[:2] and np.isfinite(fast[online.warmup:]).all()
@@ -69,7 +71,7 @@ def test_estimate_equals_the_streaming_step(estimator, samples):
 
 def test_estimate_of_another_rate_is_the_step_at_the_model_rate_mapped_back():
     positions = markers(seconds=4.0, rate=250.0)[:, :2]
-    online = OnlinePhaseEstimator(SHIPPED, calibration_samples=150)
+    online = OnlinePhaseEstimator(SHIPPED, calibration_samples=150, backend="torch")
     reference, measured = stepped(online, _resample(positions, 250.0, 100.0))
     reference, measured = _on_input_times(reference.astype(np.float64), measured, 100.0, 250.0, len(positions))
     fast = online.estimate(positions, rate=250.0)
@@ -92,7 +94,7 @@ def test_whole_recording_calibration_equals_the_offline_step():
 def test_a_long_recording_equals_the_streaming_step(samples):
     """45 s: the hand-over ends (20 s of evidence), the running statistics go on alone."""
     positions = markers(seconds=45.0)
-    online = OnlinePhaseEstimator(SHIPPED, calibration_samples=samples)
+    online = OnlinePhaseEstimator(SHIPPED, calibration_samples=samples, backend="torch")
     reference, reference_measured = stepped(online, positions)
     assert_same_phases(online.estimate(positions), reference)
     np.testing.assert_array_equal(online.measured, reference_measured)

@@ -26,7 +26,7 @@ def test_step_by_step_equals_offline_evaluation(make_oscillation, streaming, sam
     positions[1, 400:430] = np.nan  # an occlusion
     offline, measured = estimate_offline(estimator, torch.from_numpy(positions), samples)
 
-    online = OnlinePhaseEstimator(estimator, calibration_samples=samples)
+    online = OnlinePhaseEstimator(estimator, calibration_samples=samples, backend="torch")
     online.reset(3)
     stepped = np.stack([online.step(positions[:, t]) for t in range(positions.shape[1])], 1)
 
@@ -53,7 +53,7 @@ def test_training_windows_are_what_the_stream_sees(make_oscillation):
 
 @pytest.mark.slow
 def test_estimate_resamples_other_rates(make_oscillation):
-    online = OnlinePhaseEstimator(untrained(), calibration_samples=100)
+    online = OnlinePhaseEstimator(untrained(), calibration_samples=100, backend="torch")
     at_100 = make_oscillation(seconds=10, rate=100.0)
     at_200 = make_oscillation(seconds=10, rate=200.0)
     phases = online.estimate(at_200, rate=200.0)
@@ -63,13 +63,13 @@ def test_estimate_resamples_other_rates(make_oscillation):
 
 
 def test_recording_shorter_than_warmup(make_oscillation):
-    online = OnlinePhaseEstimator(untrained(), calibration_samples=200)
+    online = OnlinePhaseEstimator(untrained(), calibration_samples=200, backend="torch")
     with pytest.raises(PhaseRLError, match="shorter than the warm-up"):
         online.estimate(make_oscillation(seconds=1.5), rate=100.0)
 
 
 def test_step_checks_shape():
-    online = OnlinePhaseEstimator(untrained(), calibration_samples=20)
+    online = OnlinePhaseEstimator(untrained(), calibration_samples=20, backend="torch")
     online.reset(2)
     with pytest.raises(PhaseRLError, match=r"\[2, 3\]"):
         online.step(np.zeros((3, 3)))

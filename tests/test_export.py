@@ -79,7 +79,8 @@ def _onnx_phases(path, calibrated: torch.Tensor, rotation: torch.Tensor,
     session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     names = [i.name for i in session.get_inputs()]
     state = _initial_state(spec, calibrated.shape[0])
-    state[names.index("state_frame") - 1] = rotation.numpy()  # the calibration's rotation
+    frame = names.index("state_frame") - 1
+    state[frame] = rotation.numpy().astype(state[frame].dtype)  # the calibration's rotation, in the state's dtype
     state[names.index("state_evidence") - 1][:] = max(samples, MIN_EVIDENCE)  # and what its samples stand for
     phases, measured = [], []
     for t in range(calibrated.shape[1]):
@@ -172,6 +173,23 @@ def test_bad_format_and_missing_checkpoint_fail_in_one_line_and_write_nothing(tm
         OnlinePhaseEstimator.from_checkpoint(backend="tpu")
 
 
+def test_the_default_backend_is_the_compiled_step_where_a_compiler_is_present(monkeypatch, caplog):
+    """``auto`` (the default of OnlinePhaseEstimator and of the stream and agent commands):
+    ``compile`` with a C++ compiler on the PATH, else ``torch``, said in the log."""
+    from phase_rl.serving import backends
+
+    monkeypatch.setattr(backends.shutil, "which", lambda name: "/usr/bin/" + name if name == "g++" else None)
+    assert backends.compiler_available() and backends.resolve_backend("auto") == "compile"
+    assert isinstance(OnlinePhaseEstimator.from_checkpoint()._step, backends.CompiledStep)  # (compiles at reset)
+    monkeypatch.setattr(backends.shutil, "which", lambda name: None)
+    monkeypatch.delenv("CXX", raising=False)
+    with caplog.at_level("INFO", logger="phase_rl"):
+        online = OnlinePhaseEstimator.from_checkpoint()
+    assert online.backend == "torch" and not isinstance(online._step, backends.CompiledStep)
+    assert "no C++ compiler" in caplog.text
+    assert backends.resolve_backend("onnxruntime") == "onnxruntime"  # a named backend is kept
+
+
 def test_packed_state_holds_every_state_tensor_exactly():
     """The compile backend's one-tensor state: unpacking a packed state gives back every
     tensor of the StreamState, with its shape and dtype (counts, flags and NaN included)."""
@@ -210,5 +228,6 @@ def test_the_compiled_step_is_cached_on_disk_and_reused(positions, tmp_path, mon
     second.reset(3)
     phases = np.stack([second.step(sample) for sample in positions[:300]])
     assert np.array_equal(np.isnan(phases), np.isnan(expected)) and np.allclose(phases, expected, equal_nan=True, atol=0)
-    other = backends.compiled_cache_path(TrainedEstimator.load(), 4, torch.device("cpu"))
-    assert other != next((tmp_path / "compiled").glob("step-*.pt2"))  # another shape, another package
+    second.reset(5)  # one graph for any number of markers: still no compiling
+    assert np.isfinite(np.stack([second.step(np.tile(sample[:1], (5, 1))) for sample in positions[:300]])[-1]).all()
+    assert len(list((tmp_path / "compiled").glob("step-*.pt2"))) == 1

@@ -13,7 +13,7 @@ from phase_rl.evaluation.gaps import evaluate_gaps, span_error
 from phase_rl.run import Run
 from phase_rl.serving.online import OnlinePhaseEstimator
 
-ESTIMATOR = OnlinePhaseEstimator.from_checkpoint(calibration_samples=100)
+ESTIMATOR = OnlinePhaseEstimator.from_checkpoint(calibration_samples=100, backend="torch")
 POSITIONS = oscillation(seconds=10.0)
 
 

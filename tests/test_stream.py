@@ -32,6 +32,9 @@ TEXT_ATOL = 1e-6  # the same batch: only the 6 decimals of the text differ
 
 
 def stream_cli(*args, stdin=None, timeout=120):
+    """``python -m phase_rl.stream`` with the eager step (the reference; the compiled one is
+    tested equal to it in tests/test_export.py) unless ``args`` name a backend."""
+    args = args if any(a.startswith("backend=") for a in args) else (*args, "backend=torch")
     return subprocess.run(
         [sys.executable, "-m", "phase_rl.stream", *args], input=stdin, capture_output=True, text=True, timeout=timeout
     )
@@ -46,7 +49,7 @@ def recording():
 
 @pytest.fixture(scope="module")
 def online():
-    return OnlinePhaseEstimator.from_checkpoint(calibration_samples=SAMPLES)
+    return OnlinePhaseEstimator.from_checkpoint(calibration_samples=SAMPLES, backend="torch")
 
 
 def expected(online, positions):
@@ -213,7 +216,7 @@ def test_lsl_replay_equals_estimate(pylsl, recording, online):
     outlet = mocap_outlet(pylsl, name, MARKERS)
     process = subprocess.Popen(
         [sys.executable, "-m", "phase_rl.stream", "source=lsl", f"lsl.name={name}", "lsl.timeout_s=60",
-         "markers=[HAN2,HAN1]", f"calibration.samples={SAMPLES}", f"max_samples={len(mm)}"],
+         "markers=[HAN2,HAN1]", f"calibration.samples={SAMPLES}", f"max_samples={len(mm)}", "backend=torch"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     try:

@@ -26,8 +26,8 @@ import torch
 
 from phase_rl.errors import PhaseRLError
 from phase_rl.modules.lstm import TrainedEstimator
+from phase_rl.serving import BACKENDS
 from phase_rl.serving.step import (
-    BACKENDS,
     DTYPE,
     EagerStep,
     StreamState,
@@ -189,13 +189,19 @@ class StateLayout:
 
 
 def _as_float32(rows: torch.Tensor) -> torch.Tensor:
-    """``rows [N, k]`` as float32 columns: float64 as the bits of two float32 (exactly), others cast."""
-    return rows.contiguous().view(DTYPE) if rows.dtype == torch.float64 else rows.to(DTYPE)
+    """``rows [N, k]`` as float32 columns: float64 as the bits of two float32 (exactly; copied
+    first, as :func:`_from_float32` says why), others cast."""
+    if rows.dtype == torch.float64:
+        return rows.clone(memory_format=torch.contiguous_format).view(DTYPE)
+    return rows.to(DTYPE)
 
 
 def _from_float32(columns: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
-    """The inverse of :func:`_as_float32` for a tensor of ``dtype``."""
-    return columns.contiguous().view(torch.float64) if dtype == torch.float64 else columns.to(dtype)
+    """The inverse of :func:`_as_float32` for a tensor of ``dtype`` (a float64 one copied first:
+    reinterpreting needs an even offset and row stride, which a chunk of the packed row may lack)."""
+    if dtype == torch.float64:
+        return columns.clone(memory_format=torch.contiguous_format).view(torch.float64)
+    return columns.to(dtype)
 
 
 class PackedStep(torch.nn.Module):
@@ -212,8 +218,10 @@ class PackedStep(torch.nn.Module):
         return phase, measured, self.layout.pack(new_state)
 
 
-def aot_compile(module: torch.nn.Module, example_inputs: tuple[torch.Tensor, ...], cached: Path | None = None):
-    """``module`` compiled ahead of time by AOTInductor for inputs shaped as ``example_inputs``;
+def aot_compile(module: torch.nn.Module, example_inputs: tuple[torch.Tensor, ...], cached: Path | None = None,
+                dynamic_shapes=None):
+    """``module`` compiled ahead of time by AOTInductor for inputs shaped as ``example_inputs``
+    (``dynamic_shapes``: as ``torch.export.export`` takes them);
     returns the package loader, called as ``loader.run([inputs]) -> [outputs]`` (the call of
     ``AOTICompiledModel`` without its pytree (un)flattening, a few us per tensor).
 
@@ -223,7 +231,7 @@ def aot_compile(module: torch.nn.Module, example_inputs: tuple[torch.Tensor, ...
         return torch._inductor.aoti_load_package(str(cached)).loader
     with warnings.catch_warnings(), tempfile.TemporaryDirectory() as directory:
         warnings.simplefilter("ignore")
-        program = torch.export.export(module, example_inputs, strict=False)
+        program = torch.export.export(module, example_inputs, dynamic_shapes=dynamic_shapes, strict=False)
         package = torch._inductor.aoti_compile_and_package(program, package_path=str(Path(directory) / "graph.pt2"))
         if cached is not None:
             try:
@@ -236,10 +244,10 @@ def aot_compile(module: torch.nn.Module, example_inputs: tuple[torch.Tensor, ...
         return torch._inductor.aoti_load_package(package).loader
 
 
-def compiled_cache_path(estimator: TrainedEstimator, trajectories: int, device: torch.device) -> Path:
-    """Where the compiled step of ``estimator`` for ``trajectories`` on ``device`` is cached:
+def compiled_cache_path(estimator: TrainedEstimator, device: torch.device) -> Path:
+    """Where the compiled step of ``estimator`` on ``device`` (any number of trajectories) is cached:
     ``$PHASE_RL_CACHE`` (default ``~/.cache/phase_rl``) ``/compiled/<key>.pt2``, the key a hash
-    of the weights and config, the torch version, the machine and the shape, so that a package
+    of the weights and config, the torch version, the machine and the device, so that a package
     is only reused where it was built for."""
     digest = hashlib.sha256()
     for name, tensor in sorted(estimator.state_dict().items()):
@@ -247,7 +255,7 @@ def compiled_cache_path(estimator: TrainedEstimator, trajectories: int, device: 
         digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
     digest.update(repr((estimator.config, estimator.normaliser, estimator.rate)).encode())
     digest.update(f"{torch.__version__}|{platform.machine()}|{platform.processor()}|{sys.version_info[:2]}".encode())
-    digest.update(f"{trajectories}|{device}".encode())
+    digest.update(f"dynamic|{device}".encode())
     root = Path(os.environ.get("PHASE_RL_CACHE") or Path.home() / ".cache" / "phase_rl").expanduser()
     return root / "compiled" / f"step-{digest.hexdigest()[:24]}.pt2"
 
@@ -257,25 +265,35 @@ class CompiledStep(EagerStep):
 
     The feature step, LSTM cell and extrapolation become a few fused C++ loops around three
     matrix products, called without Python or guards in between. Its state is one packed
-    tensor (:class:`StateLayout`). The first call for a number of trajectories compiles
-    (10-30 s) and caches the compiled package on disk (:func:`compiled_cache_path`), so that
-    later processes on the same machine load it instead; on a CPU it needs a C++ compiler.
+    tensor (:class:`StateLayout`). One graph serves any number of trajectories: the first call
+    on a machine compiles it (about a minute on 2 cores) and caches the package on disk
+    (:func:`compiled_cache_path`), so that later calls and processes load it instead (tens of
+    ms); it needs a C++ compiler (:func:`compiler_available`).
     """
 
     def __init__(self, estimator: TrainedEstimator):
         super().__init__(estimator.eval())
         device = next(estimator.parameters()).device
         self.layout = StateLayout(StreamState.initial(estimator, 1, device))
-        self._compiled: dict[tuple[int, torch.device], object] = {}
+        self._compiled: dict[torch.device, object] = {}
 
     def __call__(self, state: torch.Tensor, calibrated: torch.Tensor):
+        n = state.shape[0]
+        if n == 1:  # the graph takes two or more rows (a dimension of 1 would be specialised away)
+            phase, measured, state = self(torch.cat([state, state]), torch.cat([calibrated, calibrated]))
+            return phase[:1], measured[:1], state[:1]
         inputs = [calibrated.to(DTYPE), state]
-        key = (state.shape[0], state.device)
-        if key not in self._compiled:
-            cached = compiled_cache_path(self.estimator, *key)
-            self._compiled[key] = aot_compile(PackedStep(self.estimator, self.layout), tuple(inputs), cached)
-        phase, measured, state = self._compiled[key].run(inputs)
-        return phase, measured, state
+        if state.device not in self._compiled:
+            self._compiled[state.device] = self._load_or_compile(tuple(inputs))
+        return tuple(self._compiled[state.device].run(inputs))
+
+    def _load_or_compile(self, example: tuple[torch.Tensor, torch.Tensor]):
+        cached = compiled_cache_path(self.estimator, example[1].device)
+        if not cached.is_file():
+            log.warning("backend=compile: compiling the estimator's step for this machine, once (about a minute); "
+                        "cached in %s", cached.parent)
+        markers = torch.export.Dim("markers", min=2)
+        return aot_compile(PackedStep(self.estimator, self.layout), example, cached, ({0: markers}, {0: markers}))
 
     def initial(self, n: int, device=None, calibration_samples=None) -> torch.Tensor:
         return self.layout.pack(super().initial(n, device, calibration_samples))
@@ -296,12 +314,32 @@ class CompiledStep(EagerStep):
         return torch.where(mask.unsqueeze(-1), other, state)
 
 
-def step_function(estimator: TrainedEstimator, backend: str = "torch") -> EagerStep:
-    """:func:`estimator_step` of ``estimator``, run by ``backend``: ``torch`` (eager, any device),
-    ``compile`` (compiled ahead of time by AOTInductor per number of trajectories, 10-30 s on
-    the first call of a machine, then loaded from the disk cache; the fastest) or ``onnxruntime`` (the step exported to ONNX once, a few
-    seconds; CPU). All have :class:`EagerStep`'s methods and give the same phases to float
-    tolerance."""
+def compiler_available() -> bool:
+    """Whether a C++ compiler is on the PATH (``$CXX``, ``c++``, ``g++`` or ``clang++``), which
+    AOTInductor needs to compile the step."""
+    return any(name and shutil.which(name) for name in (os.environ.get("CXX"), "c++", "g++", "clang++"))
+
+
+def resolve_backend(backend: str) -> str:
+    """``auto``: ``compile`` where a C++ compiler is present, else ``torch`` (said once, in the
+    log); any other backend as it is."""
+    if backend != "auto":
+        return backend
+    if compiler_available():
+        return "compile"
+    log.info("backend=auto: no C++ compiler on this machine, so the eager step (backend=torch); "
+             "install one (g++) for the compiled step, several times faster")
+    return "torch"
+
+
+def step_function(estimator: TrainedEstimator, backend: str = "auto") -> EagerStep:
+    """:func:`estimator_step` of ``estimator``, run by ``backend``: ``auto`` (the default:
+    ``compile`` where a C++ compiler is present, else ``torch``), ``torch`` (eager, any device),
+    ``compile`` (compiled ahead of time by AOTInductor, about a minute on the first call of a
+    machine, then loaded from the disk cache; the fastest) or ``onnxruntime`` (the step exported
+    to ONNX once, a few seconds; CPU). All have :class:`EagerStep`'s methods and give the same
+    phases to float tolerance."""
+    backend = resolve_backend(backend)
     if backend == "torch":
         return EagerStep(estimator)
     if backend == "compile":

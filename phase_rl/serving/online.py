@@ -8,7 +8,7 @@ import torch
 from phase_rl.data.trajectory import Trajectory
 from phase_rl.errors import PhaseRLError
 from phase_rl.modules.lstm import TrainedEstimator
-from phase_rl.serving.backends import step_function
+from phase_rl.serving.backends import resolve_backend, step_function
 from phase_rl.serving.recording import estimate_recording
 from phase_rl.serving.step import DTYPE
 from phase_rl.signal.calibration import Calibration
@@ -35,24 +35,26 @@ class OnlinePhaseEstimator:
     network's window has filled after it (``warmup`` samples in all).
     """
 
-    def __init__(self, estimator: TrainedEstimator, calibration_samples: int = 200, backend: str = "torch"):
+    def __init__(self, estimator: TrainedEstimator, calibration_samples: int = 200, backend: str = "auto"):
         if calibration_samples < 2:
             raise PhaseRLError(f"calibration.samples must be >= 2, got {calibration_samples}")
         self.estimator = estimator
         self.calibration_samples = int(calibration_samples)
-        self.backend = backend
-        self._step = step_function(estimator, backend)
+        self.backend = resolve_backend(backend)  # what runs: auto resolved to compile or torch
+        self._step = step_function(estimator, self.backend)
         self._device = next(estimator.parameters()).device
         self._forget(1)
 
     @classmethod
     def from_checkpoint(
-        cls, path=None, calibration_samples: int = 200, device="cpu", backend: str = "torch"
+        cls, path=None, calibration_samples: int = 200, device="cpu", backend: str = "auto"
     ) -> "OnlinePhaseEstimator":
         """Load a checkpoint (None: the one shipped with phase_rl).
 
-        ``backend="onnxruntime"`` runs :func:`estimator_step` exported to ONNX (``phase_rl[export]``):
-        the same phases to float tolerance, several times faster per step on a CPU.
+        ``backend`` (:func:`phase_rl.serving.backends.step_function`): ``auto`` runs the step
+        compiled where a C++ compiler is present (compiled once per machine, about a minute, then
+        loaded from the disk cache), else eagerly; ``torch``, ``compile`` or ``onnxruntime``
+        (``phase_rl[export]``) choose. All give the same phases to float tolerance.
         """
         return cls(TrainedEstimator.load(path, device), calibration_samples, backend)
 

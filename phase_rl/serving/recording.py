@@ -6,14 +6,14 @@ the same phases in three passes over the whole recording:
 
 1. the causal features of each trajectory, in one plain-Python loop
    (:func:`phase_rl.signal.features_loop.features_of_trajectory`);
-2. the network over every stretch of valid samples at once: the streaming LSTM restarts from
-   zeros at the first valid sample after a gap, so each stretch is an independent sequence,
-   and all of them go through one ``nn.LSTM`` call (a window network: all windows in one call);
+2. the network over all trajectories at once: the streaming LSTM's cell stepped over time
+   with the step's own arithmetic (restarted from zeros at the first valid sample after a gap,
+   held through it; a window network: all windows in one call);
 3. the extrapolation through gaps (:func:`estimator_step`'s smoothed phase increment), a
    loop over float32 scalars, as the step computes it.
 
 tests/test_estimate_fast.py proves that its phases are the streaming step's sample by sample
-(to 1e-5 rad on a moving marker, NaN at the same places).
+(to 1e-5 rad, near-still markers included; NaN at the same places).
 """
 
 from __future__ import annotations
@@ -23,10 +23,14 @@ from contextlib import contextmanager
 
 import numpy as np
 import torch
-from torch.nn.utils.rnn import pack_sequence, unpack_sequence
 
 from phase_rl.modules.lstm import TrainedEstimator, sincos_to_phase
-from phase_rl.serving.step import DTYPE, FREQUENCY_TIME_CONSTANT_S, calibrate
+from phase_rl.serving.step import (
+    DTYPE,
+    FEATURE_DTYPE,
+    FREQUENCY_TIME_CONSTANT_S,
+    calibrate,
+)
 from phase_rl.signal.features import FeatureState
 from phase_rl.signal.features_loop import features_of_trajectory
 
@@ -40,7 +44,7 @@ def estimate_recording(
     calibrated, frame = calibrate(positions.cpu(), calibration_samples)
     if calibration_samples:
         calibrated[:, : calibration_samples - 1] = float("nan")
-    features, valid = recording_features(estimator, calibrated.to(DTYPE), frame, calibration_samples)
+    features, valid = recording_features(estimator, calibrated.to(FEATURE_DTYPE), frame, calibration_samples)
     ready = valid & (_runs(valid) >= estimator.config.window)
     network_phase = _network_phases(estimator, features, valid, ready)
     phases = np.stack([_extrapolated(p, r, estimator.rate) for p, r in zip(network_phase.numpy(), ready.numpy())])
@@ -50,12 +54,12 @@ def estimate_recording(
 def recording_features(
     estimator: TrainedEstimator, calibrated: torch.Tensor, frame: torch.Tensor, calibration_samples: int | None
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Raw features ``[N, T, 6]`` and validity ``[N, T]`` of calibrated ``[N, T, 3]`` (float32),
+    """Raw features ``[N, T, 6]`` (float32) and validity ``[N, T]`` of calibrated ``[N, T, 3]`` (float64),
     as :func:`phase_rl.serving.step.trajectory_features` gives them."""
     config = estimator.config.features
     features, valid = [], []
     for trajectory, rotation in zip(calibrated, frame):
-        state = FeatureState.initial((), config, DTYPE)
+        state = FeatureState.initial((), config, FEATURE_DTYPE)
         state.calibrated_by(rotation, calibration_samples)
         f, v = features_of_trajectory(trajectory.numpy(), state, estimator.rate, config)
         features.append(f)
@@ -68,15 +72,6 @@ def _runs(valid: torch.Tensor) -> torch.Tensor:
     count = valid.long().cumsum(-1)
     since_invalid = torch.where(valid, torch.zeros_like(count), count).cummax(-1).values
     return count - since_invalid
-
-
-def _stretches(valid: np.ndarray) -> list[tuple[int, int, int]]:
-    """``(trajectory, start, stop)`` of every maximal stretch of valid samples of ``valid [N, T]``."""
-    stretches = []
-    for row, flags in enumerate(valid):
-        edges = np.flatnonzero(np.diff(np.concatenate([[0], flags.astype(np.int8), [0]])))
-        stretches += [(row, int(start), int(stop)) for start, stop in zip(edges[::2], edges[1::2])]
-    return stretches
 
 
 @contextmanager
@@ -101,20 +96,33 @@ def _network_phases(estimator: TrainedEstimator, features: torch.Tensor, valid: 
     phases = torch.full(valid.shape, float("nan"), dtype=DTYPE)
     network = estimator.network
     if estimator.config.streaming:
-        stretches = _stretches(valid.numpy())
-        if not stretches:
-            return phases
-        packed = pack_sequence([inputs[row, start:stop] for row, start, stop in stretches], enforce_sorted=False)
-        outputs = unpack_sequence(network.lstm(packed)[0])
-        for (row, start, stop), output in zip(stretches, outputs):
-            phases[row, start:stop] = sincos_to_phase(network.head(output)).cpu()
-        return phases.masked_fill(~ready, float("nan"))
+        return _streamed_phases(network, inputs, valid.to(device)).cpu().masked_fill(~ready, float("nan"))
     rows, ends = torch.nonzero(ready, as_tuple=True)
     if len(rows):
         offsets = torch.arange(1 - estimator.config.window, 1)
         windows = inputs[rows.to(device)[:, None], (ends[:, None] + offsets).to(device)]
         phases[rows, ends] = sincos_to_phase(network.window_output(windows)).cpu()
     return phases
+
+
+def _streamed_phases(network, inputs: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """The streaming network's phase ``[N, T]`` of normalised features ``[N, T, 6]``: its cell
+    stepped over time for all trajectories at once, restarted where a run of valid samples
+    starts and held where a sample is not valid, as :func:`estimator_step` steps it (the same
+    float32 cell arithmetic: a whole-sequence ``nn.LSTM`` kernel rounds otherwise, which a
+    near-still marker's phase amplifies to 1e-4 rad)."""
+    n, length, _ = inputs.shape
+    shape = (network.lstm.num_layers, n, network.lstm.hidden_size)
+    hidden = torch.zeros(shape, dtype=inputs.dtype, device=inputs.device)
+    cell = torch.zeros_like(hidden)
+    sincos = torch.empty(n, length, 2, dtype=inputs.dtype, device=inputs.device)
+    restart = torch.cat([valid[:, :1], valid[:, 1:] & ~valid[:, :-1]], 1)
+    for t in range(length):
+        keep, fresh = valid[:, t].view(1, -1, 1), restart[:, t].view(1, -1, 1)
+        out, (h1, c1) = network.step(inputs[:, t].nan_to_num(0.0), (hidden.masked_fill(fresh, 0.0), cell.masked_fill(fresh, 0.0)))
+        hidden, cell = torch.where(keep, h1, hidden), torch.where(keep, c1, cell)
+        sincos[:, t] = out
+    return sincos_to_phase(sincos)
 
 
 def _wrap32(phase: np.float32) -> np.float32:

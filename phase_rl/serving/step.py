@@ -28,9 +28,11 @@ from phase_rl.signal.features import (
     features_offline,
 )
 
-BACKENDS = ("torch", "compile", "onnxruntime")
 FREQUENCY_TIME_CONSTANT_S = 0.5  # smoothing of the phase increment used to extrapolate gaps
-DTYPE = torch.float32
+DTYPE = torch.float32  # the network, its state and the phases
+#: the feature step's arithmetic and state: float32 rounding of a near-still marker's positions,
+#: divided by its small running amplitude, would move the phase by ~1e-4 rad
+FEATURE_DTYPE = torch.float64
 
 
 @dataclass
@@ -53,7 +55,7 @@ class StreamState:
         device = torch.device(device) if device is not None else next(estimator.parameters()).device
         lstm_shape = (cfg.num_layers, n, cfg.hidden_size)
         return cls(
-            features=FeatureState.initial((n,), cfg.features, DTYPE, device, calibration_samples),
+            features=FeatureState.initial((n,), cfg.features, FEATURE_DTYPE, device, calibration_samples),
             window=torch.zeros(n, cfg.window, FEATURE_DIM, dtype=DTYPE, device=device),
             run=torch.zeros(n, dtype=torch.long, device=device),
             hidden=torch.zeros(lstm_shape, dtype=DTYPE, device=device),
@@ -90,8 +92,8 @@ def estimator_step(
     (False while extrapolating through a gap) ``[N]``, and the new state.
     """
     cfg = estimator.config
-    features, valid, feature_state = feature_step(state.features, calibrated.to(DTYPE), estimator.rate, cfg.features)
-    features = estimator.normalise(features)
+    features, valid, feature_state = feature_step(state.features, calibrated.to(FEATURE_DTYPE), estimator.rate, cfg.features)
+    features = estimator.normalise(features.to(DTYPE))
     run = (state.run + 1).masked_fill(~valid, 0)
     ready = valid & (run >= cfg.window)
     hidden, cell = state.hidden, state.cell
@@ -168,13 +170,14 @@ def trajectory_features(
     calibrated: torch.Tensor, rate: float, config: FeatureConfig, frame: torch.Tensor | None = None,
     calibration_samples=None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Raw features ``[N, T, 6]`` and validity ``[N, T]`` of calibrated trajectories, offline.
+    """Raw features ``[N, T, 6]`` (float32) and validity ``[N, T]`` of calibrated trajectories, offline.
 
-    The same dtype and feature step as :func:`estimator_step`; with ``TrainedEstimator.normalise``
+    The same dtypes and feature step as :func:`estimator_step`; with ``TrainedEstimator.normalise``
     on top this is exactly what the network sees online. ``frame`` is the calibration's rotation,
     fitted on the first ``calibration_samples`` (int or ``[N]``; None: the whole trajectory).
     """
-    return features_offline(calibrated.to(DTYPE), rate, config, frame, calibration_samples)
+    features, valid = features_offline(calibrated.to(FEATURE_DTYPE), rate, config, frame, calibration_samples)
+    return features.to(DTYPE), valid
 
 
 def calibrate(positions: torch.Tensor, samples: int | None) -> tuple[torch.Tensor, torch.Tensor]:

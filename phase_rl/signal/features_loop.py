@@ -11,9 +11,10 @@ covariance and axis, the RMS amplitudes. The first-cycle options (``half_cycle_c
 the first whole cycle, run through :func:`feature_step` itself for those samples
 (:func:`_reference_prefix`), and the loop takes over from its state.
 
-The loop computes in float64 where the step computes in float32 (DTYPE), so the features
-differ by rounding (~1e-6 relative); the discrete decisions (the half cycles' crossings)
-can only differ where a value ties with its threshold to that precision.
+The loop and the step both compute in float64 (``FEATURE_DTYPE`` of
+:mod:`phase_rl.serving.step`), in another order of operations, so the features differ by
+float64 rounding; the discrete decisions (the half cycles' crossings) can only differ where a
+value ties with its threshold to that precision.
 """
 
 from __future__ import annotations
@@ -43,12 +44,12 @@ def features_of_trajectory(positions: np.ndarray, state: FeatureState, rate: flo
     """Features ``[T, 6]`` (float32, NaN where not valid) and validity ``[T]`` of one
     trajectory's calibrated ``positions [T, 3]`` from ``state`` (batch shape ``()``), as
     :func:`features_offline` gives them."""
-    positions = np.asarray(positions, dtype=np.float32)
+    positions = np.asarray(positions, dtype=np.float64)
     features = np.full((len(positions), FEATURE_DIM), np.nan, dtype=np.float32)
     valid = np.zeros(len(positions), dtype=bool)
     start, state = _reference_prefix(positions, state, rate, config, features, valid)
     if start < len(positions):
-        _Loop(state, rate, config).run(positions[start:].astype(np.float64), features[start:], valid[start:])
+        _Loop(state, rate, config).run(positions[start:], features[start:], valid[start:])
     return features, valid
 
 

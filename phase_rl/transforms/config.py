@@ -16,6 +16,7 @@ from typing import Any
 class Backend(StrEnum):
     """How PhaseEstimator runs the streaming step (phase_rl.serving.backends.step_function)."""
 
+    auto = "auto"
     torch = "torch"
     compile = "compile"
     onnxruntime = "onnxruntime"
