@@ -1,5 +1,7 @@
 """What the estimator is trained on and with: uniform windows, buffer-calibrated copies, the loss."""
 
+import math
+
 import pytest
 import torch
 
@@ -9,9 +11,11 @@ from phase_rl.modules.lstm import TrainedEstimator
 from phase_rl.serving.step import calibrate
 from phase_rl.signal.circular import circular_error
 from phase_rl.trainers.supervised import (
+    CHORD_EPS,
     WindowSet,
     calibrated_copies,
     network_of,
+    orientation_free_loss,
     phase_loss,
 )
 
@@ -133,6 +137,19 @@ def constant_fit(angles: torch.Tensor, kind: str) -> torch.Tensor:
         phase_loss(output.expand_as(target), target, kind).backward()
         optimiser.step()
     return torch.atan2(*output.detach())
+
+
+def test_the_training_loss_takes_each_sequence_in_the_orientation_that_fits():
+    """A sequence whose labels are the output + pi (features oriented the other way than the
+    labels' convention) costs nothing; one that is wrong either way costs its lower loss."""
+    phases = torch.linspace(0, 6, 50)
+    output = torch.stack([torch.sin(phases), torch.cos(phases)], -1)[None].repeat(2, 1, 1)
+    target = output.clone()
+    target[0] = -target[0]  # labels + pi
+    target[1] = torch.stack([torch.sin(phases + 1.0), torch.cos(phases + 1.0)], -1)
+    loss = orientation_free_loss(output, target, "chord")
+    assert abs(float(loss) - (CHORD_EPS + 2 * math.sin(0.5)) / 2) < 1e-4
+    assert phase_loss(output, target, "chord") > loss + 0.5  # the plain loss charges the reversed one 2
 
 
 def test_chord_loss_is_the_circular_distance_and_fits_the_median_label():

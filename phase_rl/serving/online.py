@@ -85,24 +85,32 @@ class OnlinePhaseEstimator:
         self.n = int(n)
         self._buffer: list[torch.Tensor] = []
         self._calibration: Calibration | None = None
+        self._calibration_numpy: Calibration | None = None  # the same, of numpy arrays
         self._state = self._step.initial(self.n, self._device)
         self.measured = torch.zeros(self.n, dtype=torch.bool, device=self._device)
 
     def step(self, positions) -> np.ndarray | torch.Tensor:
         """Phases ``[n]`` for the next sample ``positions [n, 3]`` (metres; NaN = occluded)."""
         as_numpy = not isinstance(positions, torch.Tensor)
-        sample = torch.as_tensor(np.asarray(positions) if as_numpy else positions, dtype=torch.float64, device=self._device)
+        # a numpy sample stays in numpy up to the step's input: a live caller's sample arrives on
+        # a cold cache, where each tensor operation costs ~0.1 ms (docs/speed.md)
+        sample = np.asarray(positions, dtype=np.float64) if as_numpy else positions.to(self._device, torch.float64)
         if sample.shape != (self.n, 3):
             raise PhaseRLError(f"step: positions must be [{self.n}, 3] (after reset({self.n})), got {list(sample.shape)}")
         if self._calibration is None:
-            self._buffer.append(sample)
+            self._buffer.append(torch.as_tensor(sample, device=self._device))
             if len(self._buffer) < self.calibration_samples:
                 phase = torch.full((self.n,), float("nan"), dtype=DTYPE, device=self._device)
                 return phase.cpu().numpy() if as_numpy else phase
             self._calibration = Calibration.fit(torch.stack(self._buffer, 1))
+            self._calibration_numpy = self._calibration.numpy()
             self._state = self._step.calibrated_by(self._state, self._calibration.rotation, self.calibration_samples)
             self._buffer = []
-        phase, self.measured, self._state = self._step(self._state, self._calibration.apply(sample))
+        if as_numpy:
+            calibrated = torch.from_numpy(self._calibration_numpy.apply(sample)).to(self._device)
+        else:
+            calibrated = self._calibration.apply(sample)
+        phase, self.measured, self._state = self._step(self._state, calibrated)
         return phase.cpu().numpy() if as_numpy else phase
 
     def estimate(self, trajectory: Trajectory | np.ndarray, rate: float | None = None) -> np.ndarray:

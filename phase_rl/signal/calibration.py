@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 
@@ -84,7 +85,7 @@ def rotation_onto_x(direction: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
 class Calibration:
     """Centre ``[..., 3]`` and rotation ``[..., 3, 3]`` of a batch of trajectories."""
 
-    centre: torch.Tensor
+    centre: torch.Tensor  # or numpy arrays (:meth:`numpy`)
     rotation: torch.Tensor
     variance_share: torch.Tensor
 
@@ -101,8 +102,15 @@ class Calibration:
         direction, share = principal_direction(cov)
         return cls(centre=centre, rotation=rotation_onto_x(direction), variance_share=share)
 
-    def apply(self, positions: torch.Tensor) -> torch.Tensor:
-        """Calibrated positions: R (x - c). ``positions`` is ``[..., 3]`` (one sample) or ``[..., T, 3]``."""
-        if positions.dim() == self.centre.dim():
-            return ((positions - self.centre).unsqueeze(-2) @ self.rotation.transpose(-1, -2)).squeeze(-2)
-        return (positions - self.centre.unsqueeze(-2)) @ self.rotation.transpose(-1, -2)
+    def numpy(self) -> "Calibration":
+        """The same calibration as float64 numpy arrays, whose :meth:`apply` takes numpy positions
+        (the live step's input, without the tensor operations' dispatch)."""
+        return Calibration(*(t.detach().cpu().double().numpy() for t in (self.centre, self.rotation, self.variance_share)))
+
+    def apply(self, positions: torch.Tensor | np.ndarray) -> torch.Tensor | np.ndarray:
+        """Calibrated positions: R (x - c). ``positions`` is ``[..., 3]`` (one sample) or ``[..., T, 3]``,
+        of the calibration's kind (tensors, or numpy arrays after :meth:`numpy`)."""
+        centre, rotation = self.centre, self.rotation
+        if positions.ndim == centre.ndim:
+            return ((positions - centre)[..., None, :] @ rotation.swapaxes(-1, -2))[..., 0, :]
+        return (positions - centre[..., None, :]) @ rotation.swapaxes(-1, -2)

@@ -124,19 +124,34 @@ def phase_loss(output: torch.Tensor, target: torch.Tensor, kind: str) -> torch.T
     2 at π; an L1 loss on the circle, whose minimiser is a circular median, the estimate
     that minimises the mean absolute circular error the evaluation scores.
     """
+    return _pointwise_loss(output, target, kind).mean()
+
+
+def _pointwise_loss(output: torch.Tensor, target: torch.Tensor, kind: str) -> torch.Tensor:
+    """:func:`phase_loss` before its mean: per sample ``[...]`` (chord) or per component ``[..., 2]`` (mse)."""
     if kind == "chord":
-        return torch.sqrt((output - target).square().sum(-1) + CHORD_EPS**2).mean()
-    return torch.nn.functional.mse_loss(output, target)
+        return torch.sqrt((output - target).square().sum(-1) + CHORD_EPS**2)
+    return (output - target).square()
+
+
+def orientation_free_loss(output: torch.Tensor, target: torch.Tensor, kind: str) -> torch.Tensor:
+    """:func:`phase_loss` of each sequence (or window) against its labels or its labels + pi
+    (target -> -target), whichever is lower, averaged: after a short calibration buffer the
+    features may be oriented the other way than the labels' convention, and the estimator keeps
+    the orientation it starts with (docs/decisions/044-orientation-fixed-once.md), as it is scored."""
+    straight = _pointwise_loss(output, target, kind).flatten(1).mean(1)
+    turned = _pointwise_loss(output, -target, kind).flatten(1).mean(1)
+    return torch.minimum(straight, turned).mean()
 
 
 def window_loss(estimator: TrainedEstimator, batch: TrainingBatch, kind: str) -> torch.Tensor:
-    """The phase loss; in streaming mode over a sequence, on the outputs an online stream
-    emits (from the ``w``-th sample of its run of valid features on)."""
+    """The orientation-free phase loss; in streaming mode over a sequence, on the outputs an
+    online stream emits (from the ``w``-th sample of its run of valid features on)."""
     if not estimator.config.streaming:
-        return phase_loss(estimator.network.window_output(batch.windows), batch.target, kind)
+        return orientation_free_loss(estimator.network.window_output(batch.windows)[:, None], batch.target[:, None], kind)
     warmup = estimator.config.window
     output, _ = estimator.network(batch.windows)
-    return phase_loss(output[:, warmup:], batch.target[:, warmup:], kind)
+    return orientation_free_loss(output[:, warmup:], batch.target[:, warmup:], kind)
 
 
 def build_window_sets(cfg: DictConfig) -> tuple[dict[str, WindowSet], Normaliser, float]:
