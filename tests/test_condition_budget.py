@@ -53,13 +53,14 @@ def test_the_stops_samples_and_the_recovery_after_them_are_masked_apart():
 def test_a_cell_pairs_the_estimators_by_trajectory_and_clusters_by_participant():
     errors = {"a": np.array([0.1, 0.2, 0.3, 2.0]), "b": np.array([0.05, 0.15, 0.3, 0.1])}
     member = np.array([True, True, True, False])
-    cell = cb.score_cell(errors, member, ["p1", "p1", "p2", "p2"], 500)
+    flips = {"a": np.array([False, False, False, True]), "b": np.zeros(4, dtype=bool)}
+    cell = cb.score_cell(errors, member, ["p1", "p1", "p2", "p2"], 500, flips)
     assert cell["n_trajectories"] == 3 and cell["n_participants"] == 2
     assert cell["estimators"]["a"]["mean"] == pytest.approx((0.15 + 0.3) / 2)
     assert cell["minus_a"]["b"]["mean"] == pytest.approx((-0.05 + 0.0) / 2)
-    assert cell["estimators"]["a"]["off_by_pi"] == 0 and "minus_a" in cell and "b" in cell["minus_a"]
-    reversed_cell = cb.score_cell(errors, np.ones(4, dtype=bool), ["p1", "p1", "p2", "p2"], 500)
-    assert reversed_cell["estimators"]["a"]["off_by_pi"] == 1
+    assert cell["estimators"]["a"]["reversed"] == 0 and "minus_a" in cell and "b" in cell["minus_a"]
+    reversed_cell = cb.score_cell(errors, np.ones(4, dtype=bool), ["p1", "p1", "p2", "p2"], 500, flips)
+    assert reversed_cell["estimators"]["a"]["reversed"] == 1
 
 
 def test_unknown_checkpoints_and_a_missing_trained_one_are_refused(tmp_path):

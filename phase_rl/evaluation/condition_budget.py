@@ -45,7 +45,11 @@ from phase_rl.evaluation.statistics import cluster_bootstrap
 from phase_rl.modules.lstm import TrainedEstimator
 from phase_rl.run import Run
 from phase_rl.serving.recording import estimate_recording
-from phase_rl.signal.circular import circular_error, per_trajectory_error
+from phase_rl.signal.circular import (
+    circular_error,
+    orientation_free_error,
+    per_trajectory_error,
+)
 
 log = logging.getLogger("phase_rl")
 
@@ -146,10 +150,13 @@ def budget_sets(cfg: DictConfig) -> dict[str, list[Trajectory]]:
 
 def trajectory_errors(estimator: TrainedEstimator, batch: LabelledBatch, masks: dict[str, torch.Tensor],
                       calibration_samples: int | None) -> dict[str, np.ndarray]:
-    """Per mask name, the estimator's mean circular error per trajectory ``[N]`` on those samples."""
+    """Per mask name, the estimator's mean circular error per trajectory ``[N]`` on those samples,
+    in the orientation it chose (:func:`orientation_free_error` over the ``moving`` samples, one
+    choice per trajectory for all its masks), and ``reversed`` ``[N]``: where that is labels + pi."""
     phases, _ = estimate_recording(estimator, batch.positions, calibration_samples)
-    error = circular_error(phases.double(), batch.labels)
-    return {name: per_trajectory_error(error, mask).numpy() for name, mask in masks.items()}
+    _, reversed_ = orientation_free_error(phases.double(), batch.labels, masks["moving"])
+    error = circular_error(phases.double(), batch.labels + math.pi * reversed_.double().unsqueeze(-1))
+    return {**{name: per_trajectory_error(error, mask).numpy() for name, mask in masks.items()}, "reversed": reversed_.numpy()}
 
 
 def scoring_masks(cfg: DictConfig, trajectories: list[Trajectory], batch: LabelledBatch) -> dict[str, torch.Tensor]:
@@ -181,16 +188,17 @@ def budget_checkpoints(cfg: DictConfig, run: Run) -> dict[str, str | None]:
     return paths
 
 
-def score_cell(errors: dict[str, np.ndarray], member: np.ndarray, clusters: list[str], resamples: int) -> dict:
+def score_cell(errors: dict[str, np.ndarray], member: np.ndarray, clusters: list[str], resamples: int,
+               reversed_: dict[str, np.ndarray]) -> dict:
     """One cell: each estimator's error over the ``member`` trajectories (participant means, clustered
-    interval) and the paired differences of the others from the first."""
+    interval; how many it scored reversed) and the paired differences of the others from the first."""
     names = list(errors)
     groups = [c for c, m in zip(clusters, member) if m]
     cell = {"n_trajectories": int(member.sum()), "n_participants": len(set(groups)),
             "estimators": {n: cluster_bootstrap(errors[n][member], groups, resamples) for n in names},
             "minus_" + names[0]: {}}
-    for name in names:  # a whole trajectory near pi: the buffer fitted the axis with the other sign
-        cell["estimators"][name]["off_by_pi"] = int((errors[name][member] > math.pi / 2).sum())
+    for name in names:  # the buffer fitted the axis with the other sign than the labels' convention
+        cell["estimators"][name]["reversed"] = int(reversed_[name][member].sum())
     for name in names[1:]:
         cell["minus_" + names[0]][name] = cluster_bootstrap(errors[name][member] - errors[names[0]][member], groups, resamples)
     return cell
@@ -203,23 +211,24 @@ def score_budget_set(cfg: DictConfig, trajectories: list[Trajectory], estimators
     masks = scoring_masks(cfg, trajectories, batch)
     errors = {name: trajectory_errors(e, batch, masks, bcfg.calibration_samples) for name, e in estimators.items()}
     clusters, resamples = participants(trajectories), int(bcfg.resamples)
+    flips = {name: e["reversed"] for name, e in errors.items()}
     cells = []
     for family, members in conditions(trajectories).items():
         for condition, member in members.items():
             moving = {name: e["moving"] for name, e in errors.items()}
-            cells.append({"family": family, "condition": condition, **score_cell(moving, member, clusters, resamples)})
+            cells.append({"family": family, "condition": condition, **score_cell(moving, member, clusters, resamples, flips)})
         if family == "stop":
             stopped = members["with a stop: moving samples"]
             for condition, key in ((STILL, "still"), (AFTER, "after")):
                 values = {name: e[key] for name, e in errors.items()}
-                cells.append({"family": family, "condition": condition, **score_cell(values, stopped, clusters, resamples)})
+                cells.append({"family": family, "condition": condition, **score_cell(values, stopped, clusters, resamples, flips)})
     return {"n_trajectories": len(trajectories), "n_participants": len(set(clusters)), "cells": cells}
 
 
 def _interval(entry: dict) -> str:
     if not np.isfinite(entry["mean"]):
         return "—"
-    reversed_axis = f", {entry['off_by_pi']} off by π" if entry.get("off_by_pi") else ""
+    reversed_axis = f", {entry['reversed']} reversed" if entry.get("reversed") else ""
     return f"{entry['mean']:.4f} ({entry['low']:.4f} to {entry['high']:.4f}{reversed_axis})"
 
 

@@ -1,0 +1,101 @@
+"""No pi jumps (issue 29): after its first output the estimator never changes the orientation it
+chose, so a controller fed its phase never sees the phase jump by more than the motion moves.
+
+Random 3-D strokes: any direction (diagonals, where the labels' sign convention is a coin toss,
+included), 20-450 mm peak to peak, 0.3-1.5 Hz, holds at the turning points, a drifting centre.
+The latent phase is known, so the motion's own step is known: the output may not move by more
+than 1 rad beyond it between consecutive samples while the marker is measured.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from phase_rl.serving.online import OnlinePhaseEstimator
+
+RATE = 100.0
+JUMP = 1.0  # rad, beyond the motion's own step
+ONLINE = OnlinePhaseEstimator.from_checkpoint(backend="torch")  # estimate(): the step's phases, all at once
+
+
+def held_phase(seconds: float, frequency: float, hold_s: float) -> np.ndarray:
+    """A latent phase ``[T]`` advancing at ``frequency`` that holds ``hold_s`` at each turning
+    point (a multiple of pi)."""
+    step, hold = 2 * math.pi * frequency / RATE, int(round(hold_s * RATE))
+    phase, wait, values = 0.0, hold, []
+    for _ in range(int(seconds * RATE)):
+        values.append(phase)
+        if wait > 0:
+            wait -= 1
+            continue
+        turn = (math.floor(phase / math.pi) + 1) * math.pi
+        phase, wait = (turn, hold) if phase + step >= turn else (phase + step, 0)
+    return np.asarray(values)
+
+
+def stroke(direction, amplitude_pp: float, frequency: float, hold_s: float, drift_mm: float, seed: int):
+    """Positions ``[T, 3]`` (metres) and the latent phase ``[T]`` of 20 s of strokes."""
+    rng = np.random.default_rng(seed)
+    phase = held_phase(20.0, frequency, hold_s)
+    axis = np.asarray(direction) / np.linalg.norm(direction)
+    other = np.cross(axis, rng.normal(size=3))
+    other /= np.linalg.norm(other)
+    t = np.arange(len(phase)) / RATE
+    centre = np.array([0.3, -0.8, 1.1]) + 1e-3 * drift_mm * np.sin(2 * math.pi * 0.05 * t)[:, None] * rng.normal(size=3)
+    along = amplitude_pp / 2 * np.cos(phase)
+    positions = centre + along[:, None] * axis + 0.15 * amplitude_pp / 2 * np.sin(phase)[:, None] * other
+    return positions + rng.normal(0, 5e-4, positions.shape), phase
+
+
+def largest_excess_jump(positions: np.ndarray, latent: np.ndarray) -> float:
+    """The largest step of the estimate beyond the latent phase's step, over consecutive measured samples."""
+    estimate = ONLINE.estimate(positions)
+    both = ONLINE.measured[1:] & ONLINE.measured[:-1]
+    assert both.sum() > len(positions) // 2, "the estimator measured most of the recording"
+    jumps = np.abs(np.angle(np.exp(1j * np.diff(estimate))))
+    motion = np.abs(np.diff(latent))
+    return float((jumps - motion)[both].max())
+
+
+directions = st.one_of(
+    st.tuples(*[st.floats(-1, 1)] * 3).filter(lambda v: np.linalg.norm(v) > 0.2),
+    st.sampled_from([(1, 1, 0), (1, -1, 0), (0, 1, -1), (1, 1, 1), (-1, 1, 1), (1, 0.98, 0.05)]),  # diagonals
+)
+strokes = st.tuples(directions, st.floats(0.02, 0.45), st.floats(0.3, 1.5), st.floats(0.0, 0.6),
+                    st.floats(0.0, 30.0), st.integers(0, 10_000))
+
+
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(strokes)
+def test_no_jump_beyond_the_motion(parameters):
+    positions, latent = stroke(*parameters)
+    assert largest_excess_jump(positions, latent) <= JUMP
+
+
+@pytest.mark.slow
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(strokes)
+def test_no_jump_beyond_the_motion_many_strokes(parameters):
+    positions, latent = stroke(*parameters)
+    assert largest_excess_jump(positions, latent) <= JUMP
+
+
+@pytest.mark.parametrize("seed", [0, 1, 3])
+def test_a_diagonal_stroke_after_a_short_buffer_keeps_its_orientation(seed):
+    """The case of issue 29: two lab components of similar size, so the buffer and the running
+    axis disagree on the labels' sign convention (the rule removed by record 044 flipped the
+    output mid-stream here). After a 0.2 s buffer the output keeps its orientation: no jump
+    once its first half second has passed, and never ~pi off the rest of the recording."""
+    online = OnlinePhaseEstimator.from_checkpoint(calibration_samples=20, backend="torch")
+    positions, latent = stroke((-0.8, 1.0, 0.2), 0.43, 0.5, 0.2, 20.0, seed)
+    estimate = online.estimate(positions)
+    settled = online.warmup + int(0.5 * RATE)
+    jumps = np.abs(np.angle(np.exp(1j * np.diff(estimate[settled:])))) - np.abs(np.diff(latent[settled:]))
+    assert jumps.max() <= JUMP
+    offset = np.angle(np.exp(1j * (estimate[settled:] - latent[settled:])))
+    assert np.abs(np.angle(np.exp(1j * (offset - np.median(offset))))).max() < 2.0
