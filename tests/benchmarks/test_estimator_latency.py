@@ -1,7 +1,8 @@
 """Latency of online phase estimation and of one closed-loop decision, one thread.
 
 Run: python -m pytest tests/benchmarks -m benchmark
-Floors (issues): ``OnlinePhaseEstimator.step`` for 8 trajectories <= 100 us median;
+Floors (issues): ``OnlinePhaseEstimator.step`` for 8 trajectories <= 100 us median, and the
+default step (``backend=auto``) <= 3x a bare ``LSTMCell`` step measured in the same test;
 one decision (synthesis + calibration + estimator + DQN, B = 1, M = 8) <= 200 us median (the
 TorchRL chain and the actor as they are, and fused into one graph by ``CompiledDecision``);
 env with the full chain, B = 256, M = 8, >= 1e5 oscillator-steps/s.
@@ -53,6 +54,45 @@ def _warmed_up(online: OnlinePhaseEstimator):
     return iter(np.tile(positions[100:], (200, 1, 1)))
 
 
+def test_default_step_against_a_bare_lstm_cell(benchmark):
+    """Issue 29: ``OnlinePhaseEstimator.step`` with no option (``backend=auto``: the compiled step
+    where a C++ compiler is present) <= 3x a bare ``torch.nn.LSTMCell`` step of the same size for
+    8 markers, both timed in this test, in interleaved blocks so that the host's load hits both."""
+    import time
+
+    online = OnlinePhaseEstimator.from_checkpoint(calibration_samples=20)
+    samples = _warmed_up(online)  # (the compiled step is loaded or compiled here)
+    cell = torch.nn.LSTMCell(6, online.estimator.config.hidden_size)
+    x, h, c = torch.randn(N, 6), torch.zeros(N, cell.hidden_size), torch.zeros(N, cell.hidden_size)
+
+    def per_call_us(call, calls=300) -> np.ndarray:
+        times = np.empty(calls)
+        for i in range(calls):
+            start = time.perf_counter()
+            call()
+            times[i] = time.perf_counter() - start
+        return times * 1e6
+
+    measured = {}
+
+    def run_once():
+        steps, cells = [], []
+        with torch.no_grad():
+            for _ in range(10):
+                steps.append(per_call_us(lambda: online.step(next(samples))))
+                cells.append(per_call_us(lambda: cell(x, (h, c))))
+        measured.update(step=np.median(np.concatenate(steps)), cell=np.median(np.concatenate(cells)))
+
+    benchmark.pedantic(run_once, rounds=1, iterations=1)
+    ratio = measured["step"] / measured["cell"]
+    benchmark.extra_info.update(step_median_us=measured["step"], cell_median_us=measured["cell"], ratio=ratio,
+                                backend=online.backend)
+    print(f"\ndefault OnlinePhaseEstimator.step (backend={online.backend}), {N} markers: {measured['step']:.1f} us median; "
+          f"bare LSTMCell step: {measured['cell']:.1f} us; ratio {ratio:.2f} (target <= 3)")
+    if online.backend == "compile":
+        assert ratio <= 3.0
+
+
 @pytest.mark.parametrize("streaming", [True, False], ids=["shipped-streaming", "window-of-10"])
 def test_online_step_8_trajectories(benchmark, streaming):
     estimator = TrainedEstimator.load()
@@ -60,11 +100,11 @@ def test_online_step_8_trajectories(benchmark, streaming):
         estimator = TrainedEstimator(
             type(estimator.config)(**{**estimator.config.__dict__, "streaming": streaming}), estimator.normaliser, estimator.rate
         ).eval()
-    online = OnlinePhaseEstimator(estimator, calibration_samples=20)
+    online = OnlinePhaseEstimator(estimator, calibration_samples=20, backend="torch")
     samples = _warmed_up(online)
     benchmark(lambda: online.step(next(samples)))
     median = _median_us(benchmark)
-    print(f"\nOnlinePhaseEstimator.step, {N} trajectories, streaming={streaming}: {median:.1f} us median")
+    print(f"\nOnlinePhaseEstimator.step (eager), {N} trajectories, streaming={streaming}: {median:.1f} us median")
 
 
 @pytest.mark.parametrize("backend", ["compile", "onnxruntime"])
