@@ -7,6 +7,7 @@ mode the same LSTM carries its state from sample to sample instead of re-reading
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import asdict, fields
 from pathlib import Path
 
@@ -94,6 +95,15 @@ class TrainedEstimator(nn.Module):
     def normalise(self, features: torch.Tensor) -> torch.Tensor:
         """Network input from raw features (invalid entries are zeroed, then min-max scaled)."""
         return self.normaliser(features.masked_fill(torch.isnan(features), 0.0))
+
+    def weights_digest(self) -> str:
+        """The first 16 hex digits of the sha256 of the network's state_dict (each name, then its
+        tensor's bytes, in order): what docs/protocol.md and docs/results.md name a checkpoint by."""
+        digest = hashlib.sha256()
+        for name, tensor in self.network.state_dict().items():
+            digest.update(name.encode())
+            digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+        return digest.hexdigest()[:16]
 
     def save(self, path: Path, **info) -> None:
         """Write the checkpoint atomically (temporary file, then rename)."""

@@ -27,6 +27,7 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 
 from phase_rl.errors import PhaseRLError
+from phase_rl.modules.lstm import TrainedEstimator
 from phase_rl.run import Run, atomic_write_text
 
 log = logging.getLogger("phase_rl")
@@ -89,7 +90,8 @@ def assemble(folder: Path) -> str:
         path = folder / f"{part}.md"
         if path.exists():
             meta = json.loads((folder / f"{part}.json").read_text())["provenance"]
-            sections.append(f"## {title}\n\ncommit {meta['commit']}, {meta['date']}, {meta['machine']}, "
+            estimator = f", estimator {meta['estimator']}" if "estimator" in meta else ""
+            sections.append(f"## {title}\n\ncommit {meta['commit']}{estimator}, {meta['date']}, {meta['machine']}, "
                             f"{meta['seconds']:.0f} s\n\n{path.read_text()}")
     return "# Report (docs/protocol.md)\n\n" + "\n".join(sections)
 
@@ -107,6 +109,7 @@ def run_report(cfg: DictConfig, run: Run) -> None:
         start = time.perf_counter()
         results = run_part(cfg, run, part, folder)
         results["provenance"] = {"commit": revision, "date": date.today().isoformat(), "seconds": time.perf_counter() - start,
+                                 "estimator": TrainedEstimator.load(cfg.trainer.evaluation.checkpoint).weights_digest(),
                                  "machine": f"{platform.machine()}, {platform.system()}, {_cores()} cores",
                                  "config": OmegaConf.to_container(rcfg, resolve=True, enum_to_str=True)}
         with _locked(folder):
