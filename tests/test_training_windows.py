@@ -90,16 +90,18 @@ def test_fine_tuning_may_change_the_features_and_saves_the_runs(tmp_path):
 
 
 def test_a_checkpoint_saved_with_the_removed_whole_cycle_centre_loads_where_it_was_off(tmp_path):
-    """model.features.whole_cycle_centre was removed: the shipped checkpoint, saved with it
-    off, loads without it; one saved with it on is refused in one line naming the file."""
+    """model.features.whole_cycle_centre was removed: a checkpoint saved with it off (as the
+    ones of earlier versions were) loads without it; one saved with it on is refused in one
+    line naming the file."""
     import pytest
 
     from phase_rl.errors import CheckpointError
     from phase_rl.modules.lstm import SHIPPED_CHECKPOINT
 
     payload = torch.load(SHIPPED_CHECKPOINT, weights_only=False)
-    assert payload["config"]["features"]["whole_cycle_centre"] is False
-    assert not hasattr(TrainedEstimator.load().config.features, "whole_cycle_centre")
+    off = {**payload["config"]["features"], "whole_cycle_centre": False}
+    torch.save({**payload, "config": {**payload["config"], "features": off}}, tmp_path / "off.pt")
+    assert not hasattr(TrainedEstimator.load(tmp_path / "off.pt").config.features, "whole_cycle_centre")
     features = {**payload["config"]["features"], "whole_cycle_centre": True, "handover_s": None}
     torch.save({**payload, "config": {**payload["config"], "features": features}}, tmp_path / "on.pt")
     with pytest.raises(CheckpointError) as error:
@@ -120,7 +122,7 @@ def test_model_options_train_the_shipped_and_the_papers_features():
     from tests.test_cli import compose_config
 
     saved = dict(torch.load(SHIPPED_CHECKPOINT, weights_only=False)["config"]["features"])
-    assert saved.pop("whole_cycle_centre") is False  # (removed since; saved off)
+    assert saved.pop("whole_cycle_centre", False) is False  # (removed since; checkpoints of earlier versions saved it off)
     assert asdict(FeatureConfig()) == saved
     assert OmegaConf.to_container(compose_config().model.features) == saved
     paper = OmegaConf.to_container(compose_config("model=paper").model.features)
