@@ -13,10 +13,12 @@ import math
 
 import numpy as np
 import pytest
+import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from phase_rl.serving.online import OnlinePhaseEstimator
+from phase_rl.signal.circular import excess_jumps
 
 RATE = 100.0
 JUMP = 1.0  # rad, beyond the motion's own step
@@ -59,7 +61,10 @@ def largest_excess_jump(positions: np.ndarray, latent: np.ndarray) -> float:
     assert both.sum() > len(positions) // 2, "the estimator measured most of the recording"
     jumps = np.abs(np.angle(np.exp(1j * np.diff(estimate))))
     motion = np.abs(np.diff(latent))
-    return float((jumps - motion)[both].max())
+    largest = float((jumps - motion)[both].max())
+    counted = excess_jumps(torch.from_numpy(estimate), torch.from_numpy(latent), torch.from_numpy(ONLINE.measured), JUMP)
+    assert (int(counted) > 0) == (largest > JUMP)  # the report's count (phase_rl.signal.circular) agrees
+    return largest
 
 
 directions = st.one_of(

@@ -57,6 +57,16 @@ def orientation_free_error(estimate: torch.Tensor, target: torch.Tensor,
     return torch.where(reversed_, turned, straight), reversed_
 
 
+def excess_jumps(estimate: torch.Tensor, reference: torch.Tensor, valid: torch.Tensor,
+                 threshold: float = 1.0) -> torch.Tensor:
+    """Per trajectory ``[...]``: the steps between consecutive samples of ``estimate [..., T]``
+    that exceed the ``reference``'s own step (the motion's phase) by more than ``threshold`` rad,
+    where both samples are ``valid`` (issue 29: a controller must never see the phase jump)."""
+    step = wrap(estimate.diff(dim=-1)).abs() - wrap(reference.diff(dim=-1)).abs()
+    both = valid[..., 1:] & valid[..., :-1]
+    return ((step > threshold) & both).sum(-1)
+
+
 def set_summary(per_trajectory: torch.Tensor) -> dict[str, float]:
     """Mean ± std (population std, as the paper) over trajectories, ignoring NaN rows."""
     values = per_trajectory[torch.isfinite(per_trajectory)].double()

@@ -18,7 +18,7 @@ from phase_rl.evaluation.statistics import cluster_bootstrap
 from phase_rl.modules.lstm import TrainedEstimator
 from phase_rl.serving.step import calibrate, estimate_offline, stream_phases
 from phase_rl.signal.baselines import estimate_baseline
-from phase_rl.signal.circular import orientation_free_error, set_summary
+from phase_rl.signal.circular import excess_jumps, orientation_free_error, set_summary
 
 log = logging.getLogger("phase_rl")
 
@@ -111,8 +111,10 @@ def buffer_rows(trajectories: list[Trajectory], estimator: TrainedEstimator, por
     scored = ScoredSet(trajectories, float(ecfg.buffer_score_from_s), edge_s)
     rows = {}
     for samples in ecfg.buffer_samples:
-        lstm = scored.errors(estimate_offline(estimator, scored.batch.positions, int(samples))[0])
+        phases, measured = estimate_offline(estimator, scored.batch.positions, int(samples))
+        lstm = scored.errors(phases)
         reversed_axis = scored.reversed.numpy()
+        jumps = excess_jumps(phases.double(), scored.batch.labels, measured)  # over the whole output, start included
         calibrated, _ = calibrate(scored.batch.positions, int(samples))
         calibrated[:, : int(samples) - 1] = float("nan")  # the buffer's samples, withheld as from the LSTM
         phase_portrait = scored.errors(estimate_baseline("phase_portrait", calibrated, scored.rate, **portrait))
@@ -120,6 +122,7 @@ def buffer_rows(trajectories: list[Trajectory], estimator: TrainedEstimator, por
             "seconds": int(samples) / scored.rate, "lstm": float(np.nanmean(lstm)),
             "lstm_participants": cluster_bootstrap(lstm, scored.clusters, int(ecfg.resamples)),
             "reversed": int(reversed_axis.sum()),
+            "jumps": int(jumps.sum()), "jump_trajectories": int((jumps > 0).sum()),
             "phase_portrait": float(np.nanmean(phase_portrait)),
         }
         log.info("buffer l=%d: LSTM %.4f (%d reversed), phase portrait %.4f", samples, rows[str(samples)]["lstm"],
@@ -172,11 +175,11 @@ def estimator_tables(results: dict) -> str:
                  for m in methods[1:]]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     lines += ["", "| l (samples) | l (s) | paper | LSTM | LSTM, participants (95 % CI) | reversed orientation "
-              "| phase portrait (tuned) |", "| --- | --- | --- | --- | --- | --- | --- |"]
+              "| jumps > 1 rad (trajectories) | phase portrait (tuned) |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for samples, row in results["buffers"].items():
         paper = f"{PAPER_BUFFER[int(samples)]:.3f}" if int(samples) in PAPER_BUFFER else "—"
         lines.append(f"| {samples} | {row['seconds']:g} | {paper} | {row['lstm']:.4f} | {_interval(row['lstm_participants'])} "
-                     f"| {row['reversed']} | {row['phase_portrait']:.4f} |")
+                     f"| {row['reversed']} | {row.get('jumps', '—')} ({row.get('jump_trajectories', '—')}) | {row['phase_portrait']:.4f} |")
     return "\n".join(lines) + "\n"
 
 
