@@ -70,14 +70,11 @@ def test_the_numpy_twins_give_the_torch_functions_values():
                                rtol=0, atol=1e-14)
     assert ellipse_from_phase_numpy(0.5, alpha, beta).shape == (3,)
     omega = rng.normal(4.0, 1.0, phases.shape)
-    agent_phase = rng.normal(0, 3, phases.shape)
     for controlled in (-1, 2):
         for got, want in zip(sync_state_numpy(phases, controlled), sync_state(torch_phases, controlled)):
             np.testing.assert_allclose(got, want.numpy(), rtol=0, atol=1e-12)
-        for agent in (None, agent_phase):
-            want = sync_observation(torch_phases, torch.from_numpy(omega), controlled,
-                                    None if agent is None else torch.from_numpy(agent))
-            np.testing.assert_allclose(sync_observation_numpy(phases, omega, controlled, agent), want.numpy(), rtol=0, atol=1e-12)
+        want = sync_observation(torch_phases, torch.from_numpy(omega), controlled)
+        np.testing.assert_allclose(sync_observation_numpy(phases, omega, controlled), want.numpy(), rtol=0, atol=1e-12)
 
 
 def test_phase_locking_act_gives_the_tensordict_forwards_actions():

@@ -82,6 +82,16 @@ def as_tensordict_module(network: PhaseLSTM) -> TensorDictModule:
     return TensorDictModule(_WindowHead(network), in_keys=["features_window"], out_keys=["phase_sincos"])
 
 
+def state_digest(module: nn.Module) -> "hashlib._Hash":
+    """The sha256 of ``module``'s state_dict: each name, then its tensor's bytes, in order (to
+    update further, or to read with ``hexdigest``)."""
+    digest = hashlib.sha256()
+    for name, tensor in module.state_dict().items():
+        digest.update(name.encode())
+        digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+    return digest
+
+
 class TrainedEstimator(nn.Module):
     """A trained network with everything needed to use it: config, normaliser, rate."""
 
@@ -97,13 +107,9 @@ class TrainedEstimator(nn.Module):
         return self.normaliser(features.masked_fill(torch.isnan(features), 0.0))
 
     def weights_digest(self) -> str:
-        """The first 16 hex digits of the sha256 of the network's state_dict (each name, then its
-        tensor's bytes, in order): what docs/protocol.md and docs/results.md name a checkpoint by."""
-        digest = hashlib.sha256()
-        for name, tensor in self.network.state_dict().items():
-            digest.update(name.encode())
-            digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
-        return digest.hexdigest()[:16]
+        """The first 16 hex digits of :func:`state_digest` of the network: what docs/protocol.md
+        and docs/results.md name a checkpoint by."""
+        return state_digest(self.network).hexdigest()[:16]
 
     def save(self, path: Path, **info) -> None:
         """Write the checkpoint atomically (temporary file, then rename)."""

@@ -9,7 +9,6 @@ state; with the eager :class:`phase_rl.serving.step.EagerStep` they are the ``to
 
 from __future__ import annotations
 
-import hashlib
 import io
 import logging
 import math
@@ -25,7 +24,7 @@ from pathlib import Path
 import torch
 
 from phase_rl.errors import PhaseRLError
-from phase_rl.modules.lstm import TrainedEstimator
+from phase_rl.modules.lstm import TrainedEstimator, state_digest
 from phase_rl.serving import BACKENDS
 from phase_rl.serving.step import (
     DTYPE,
@@ -249,10 +248,7 @@ def compiled_cache_path(estimator: TrainedEstimator, device: torch.device) -> Pa
     ``$PHASE_RL_CACHE`` (default ``~/.cache/phase_rl``) ``/compiled/<key>.pt2``, the key a hash
     of the weights and config, the torch version, the machine and the device, so that a package
     is only reused where it was built for."""
-    digest = hashlib.sha256()
-    for name, tensor in sorted(estimator.state_dict().items()):
-        digest.update(name.encode())
-        digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+    digest = state_digest(estimator)
     digest.update(repr((estimator.config, estimator.normaliser, estimator.rate)).encode())
     digest.update(f"{torch.__version__}|{platform.machine()}|{platform.processor()}|{sys.version_info[:2]}".encode())
     digest.update(f"dynamic|{device}".encode())

@@ -30,6 +30,7 @@ from phase_rl.serving.step import (
     FEATURE_DTYPE,
     FREQUENCY_TIME_CONSTANT_S,
     calibrate,
+    lstm_cell_step,
 )
 from phase_rl.signal.features import FeatureState
 from phase_rl.signal.features_loop import features_of_trajectory
@@ -93,10 +94,10 @@ def _network_phases(estimator: TrainedEstimator, features: torch.Tensor, valid: 
     """The network's phase ``[N, T]`` at every sample where it is used (``ready``; NaN elsewhere)."""
     device = next(estimator.parameters()).device
     inputs = estimator.normalise(features).to(device)
-    phases = torch.full(valid.shape, float("nan"), dtype=DTYPE)
     network = estimator.network
     if estimator.config.streaming:
         return _streamed_phases(network, inputs, valid.to(device)).cpu().masked_fill(~ready, float("nan"))
+    phases = torch.full(valid.shape, float("nan"), dtype=DTYPE)
     rows, ends = torch.nonzero(ready, as_tuple=True)
     if len(rows):
         offsets = torch.arange(1 - estimator.config.window, 1)
@@ -106,22 +107,16 @@ def _network_phases(estimator: TrainedEstimator, features: torch.Tensor, valid: 
 
 
 def _streamed_phases(network, inputs: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """The streaming network's phase ``[N, T]`` of normalised features ``[N, T, 6]``: its cell
-    stepped over time for all trajectories at once, restarted where a run of valid samples
-    starts and held where a sample is not valid, as :func:`estimator_step` steps it (the same
-    float32 cell arithmetic: a whole-sequence ``nn.LSTM`` kernel rounds otherwise, which a
-    near-still marker's phase amplifies to 1e-4 rad)."""
+    """The streaming network's phase ``[N, T]`` of normalised features ``[N, T, 6]``: the step's
+    own :func:`lstm_cell_step` over time for all trajectories at once (a whole-sequence
+    ``nn.LSTM`` kernel rounds otherwise, which a near-still marker's phase amplifies to 1e-4 rad)."""
     n, length, _ = inputs.shape
-    shape = (network.lstm.num_layers, n, network.lstm.hidden_size)
-    hidden = torch.zeros(shape, dtype=inputs.dtype, device=inputs.device)
+    hidden = torch.zeros(network.lstm.num_layers, n, network.lstm.hidden_size, dtype=inputs.dtype, device=inputs.device)
     cell = torch.zeros_like(hidden)
     sincos = torch.empty(n, length, 2, dtype=inputs.dtype, device=inputs.device)
     restart = torch.cat([valid[:, :1], valid[:, 1:] & ~valid[:, :-1]], 1)
     for t in range(length):
-        keep, fresh = valid[:, t].view(1, -1, 1), restart[:, t].view(1, -1, 1)
-        out, (h1, c1) = network.step(inputs[:, t].nan_to_num(0.0), (hidden.masked_fill(fresh, 0.0), cell.masked_fill(fresh, 0.0)))
-        hidden, cell = torch.where(keep, h1, hidden), torch.where(keep, c1, cell)
-        sincos[:, t] = out
+        sincos[:, t], hidden, cell = lstm_cell_step(network, inputs[:, t], valid[:, t], restart[:, t], hidden, cell)
     return sincos_to_phase(sincos)
 
 

@@ -82,6 +82,17 @@ class StreamState:
         self.features.update_where(mask, other.features)
 
 
+def lstm_cell_step(network, features: torch.Tensor, valid: torch.Tensor, restart: torch.Tensor,
+                   hidden: torch.Tensor, cell: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One sample of the streaming LSTM for ``N`` trajectories: normalised features ``[N, 6]``,
+    the state restarted from zeros where ``restart [N]`` (a run of valid samples begins) and held
+    where not ``valid [N]``. Returns (sin, cos) ``[N, 2]`` and the new ``hidden``, ``cell``."""
+    fresh = restart.view(1, -1, 1)
+    sincos, (h1, c1) = network.step(features, (hidden.masked_fill(fresh, 0.0), cell.masked_fill(fresh, 0.0)))
+    keep = valid.view(1, -1, 1)
+    return sincos, torch.where(keep, h1, hidden), torch.where(keep, c1, cell)
+
+
 @torch.no_grad()
 def estimator_step(
     estimator: TrainedEstimator, state: StreamState, calibrated: torch.Tensor
@@ -98,11 +109,7 @@ def estimator_step(
     ready = valid & (run >= cfg.window)
     hidden, cell = state.hidden, state.cell
     if cfg.streaming:
-        restart = (run == 1).view(1, -1, 1)
-        h0, c0 = hidden.masked_fill(restart, 0.0), cell.masked_fill(restart, 0.0)
-        sincos, (h1, c1) = estimator.network.step(features, (h0, c0))
-        keep = valid.view(1, -1, 1)
-        hidden, cell = torch.where(keep, h1, hidden), torch.where(keep, c1, cell)
+        sincos, hidden, cell = lstm_cell_step(estimator.network, features, valid, run == 1, hidden, cell)
         window = state.window
     else:
         shifted = torch.cat([state.window[:, 1:], features.unsqueeze(1)], 1)

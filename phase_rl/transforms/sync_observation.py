@@ -54,12 +54,9 @@ def sync_state_numpy(phase: np.ndarray, controlled: int) -> tuple[np.ndarray, np
     return np.arctan2(imag, real), np.sqrt(mean_cos**2 + mean_sin**2)
 
 
-def sync_observation_numpy(phase: np.ndarray, omega: np.ndarray, controlled: int,
-                           agent_phase: np.ndarray | None = None) -> np.ndarray:
-    """:func:`sync_observation` for numpy arrays (the live agent's per-sample path)."""
-    if agent_phase is not None:
-        a = controlled % phase.shape[-1]
-        phase = np.concatenate([phase[..., :a], agent_phase[..., a : a + 1].astype(phase.dtype), phase[..., a + 1 :]], -1)
+def sync_observation_numpy(phase: np.ndarray, omega: np.ndarray, controlled: int) -> np.ndarray:
+    """:func:`sync_observation` for numpy arrays, the agent's phase in ``phase`` (the live
+    agent's per-sample path)."""
     angle, modulus = sync_state_numpy(phase, controlled)
     agent_omega = omega[..., controlled % omega.shape[-1]]
     return np.stack([angle, 1.0 - modulus, agent_omega.astype(angle.dtype)], -1)
