@@ -169,3 +169,21 @@ def test_chord_loss_is_the_circular_distance_and_fits_the_median_label():
     assert abs(chord) < 0.05 and mse > 0.4
     score = lambda fit: circular_error(fit.expand_as(angles), angles).mean()
     assert score(chord) < 0.9 * score(mse)  # 0.48 against 0.57
+
+
+def test_extra_data_joins_each_dataset_split_by_its_own_split():
+    from phase_rl.data.dataset import load_dataset, split_dataset
+    from phase_rl.trainers.supervised import training_splits
+    from tests.test_cli import compose_config
+
+    cfg = compose_config("data=tiny", "+data@trainer.supervised.extra_data.more=tiny",
+                         "trainer.supervised.extra_data.more.synthetic.seed=7")
+    base = split_dataset(load_dataset(cfg.data), cfg.data.split)
+    more = split_dataset(load_dataset(cfg.trainer.supervised.extra_data.more), cfg.data.split)
+    joined = training_splits(cfg)
+    for name in ("train", "val"):
+        assert [t.positions.tobytes() for t in joined[name]] == \
+            [t.positions.tobytes() for t in base[name] + more[name]]
+    assert not any((a.positions == b.positions).all() for a in base["train"] for b in more["train"]
+                   if a.positions.shape == b.positions.shape)  # another seed, other trajectories
+    assert len(training_splits(compose_config("data=tiny"))["train"]) == len(base["train"])

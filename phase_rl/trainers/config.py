@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Any
 
-from phase_rl.data.config import OutOfFamilyConfig, SyntheticConfig
+from phase_rl.data.config import DataConfig, OutOfFamilyConfig, SyntheticConfig
 from phase_rl.errors import PhaseRLError
 
 
@@ -86,6 +86,9 @@ class SupervisedConfig:
     # fine-tuning: start from this estimator checkpoint ("shipped": the package's) instead of
     # random weights, keeping its normaliser; its model config must be the run's
     init_checkpoint: str | None = None
+    # more datasets whose train and val splits join those of ``data`` (each split by its own
+    # ``split``), e.g. ``defaults: [/data@trainer.supervised.extra_data.wide: synthetic_wide]``
+    extra_data: dict[str, DataConfig] = field(default_factory=dict)
 
 
 @dataclass

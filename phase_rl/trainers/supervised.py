@@ -154,11 +154,19 @@ def window_loss(estimator: TrainedEstimator, batch: TrainingBatch, kind: str) ->
     return orientation_free_loss(output[:, warmup:], batch.target[:, warmup:], kind)
 
 
+def training_splits(cfg: DictConfig) -> dict[str, list]:
+    """The train and val trajectories of ``data`` and of every ``trainer.supervised.extra_data``
+    entry, each dataset split by its own ``split``, the lists joined in that order."""
+    datasets = [cfg.data, *cfg.trainer.supervised.extra_data.values()]
+    splits = [split_dataset(load_dataset(data), data.split) for data in datasets]
+    return {name: [t for split in splits for t in split[name]] for name in ("train", "val")}
+
+
 def build_window_sets(cfg: DictConfig) -> tuple[dict[str, WindowSet], Normaliser, float]:
     """Label, calibrate and featurise train and val; fit the normaliser on them only."""
     model_cfg = estimator_config_from(cfg.model)
     train_cfg = cfg.trainer.supervised
-    splits = split_dataset(load_dataset(cfg.data), cfg.data.split)
+    splits = training_splits(cfg)
     length = train_cfg.sequence_length if model_cfg.streaming else model_cfg.window
     raw: dict[str, tuple] = {}
     for name in ("train", "val"):
