@@ -1,5 +1,5 @@
 """The ``condition_budget`` stage (phase_rl/evaluation/condition_budget.py): conditions from the
-tags, the stops' samples apart, paired differences; the stage and +experiment=estimator_wide on
+tags, the stops' samples apart, paired differences; the stage and +experiment=estimator_wide and estimator_mixed on
 tiny settings (slow)."""
 
 import json
@@ -73,6 +73,19 @@ def test_unknown_checkpoints_and_a_missing_trained_one_are_refused(tmp_path):
     assert cb.budget_checkpoints(composed("+experiment=condition_budget"), Run(dir=tmp_path)) == {"shipped": None}
 
 
+def test_the_test_set_is_the_runs_test_split_and_needs_synthetic_tags(tmp_path):
+    from phase_rl.data.dataset import load_dataset, split_dataset
+
+    cfg = composed("+experiment=condition_budget", *WIDE_TINY, f"data.cache_dir={tmp_path}", "condition_budget.sets=[test,val]")
+    sets = cb.budget_sets(cfg)
+    splits = split_dataset(load_dataset(cfg.data), cfg.data.split)
+    assert list(sets) == ["test", "val"]
+    assert [t.positions.tobytes() for t in sets["test"]] == [t.positions.tobytes() for t in splits["test"]]
+    assert {t.group for t in sets["test"]} == {2}  # data=tiny's test group
+    with pytest.raises(PhaseRLError, match="data.source"):
+        cb.check_budget_config(composed("+experiment=condition_budget", f"data.source={tmp_path}", "condition_budget.sets=[test]"))
+
+
 @pytest.mark.slow
 def test_the_stage_scores_both_sets_by_condition_with_two_checkpoints(tmp_path):
     other = tmp_path / "other.pt"
@@ -99,10 +112,15 @@ def test_the_stage_scores_both_sets_by_condition_with_two_checkpoints(tmp_path):
 
 
 @pytest.mark.slow
-def test_estimator_wide_fine_tunes_and_compares_with_the_shipped_one_on_tiny_settings(tmp_path):
+@pytest.mark.parametrize("experiment", ["estimator_wide", "estimator_mixed"])
+def test_a_wide_fine_tune_compares_with_the_shipped_one_on_tiny_settings(tmp_path, experiment):
     from phase_rl.train import run_stages
 
-    cfg = composed("+experiment=estimator_wide", *WIDE_TINY, f"data.cache_dir={tmp_path / 'cache'}",
+    mixed = () if experiment == "estimator_wide" else (  # its wide half tiny too, another seed
+        "trainer.supervised.extra_data.wide.synthetic.groups=2", "trainer.supervised.extra_data.wide.synthetic.participants=2",
+        "trainer.supervised.extra_data.wide.synthetic.trials=2", "trainer.supervised.extra_data.wide.synthetic.sinusoidal_groups=[]", "trainer.supervised.extra_data.wide.synthetic.duration_s=[15.0,20.0]",
+        "trainer.supervised.extra_data.wide.split.train_groups=[1]", "trainer.supervised.extra_data.wide.split.test_groups=[2]")
+    cfg = composed(f"+experiment={experiment}", *WIDE_TINY, *mixed, f"data.cache_dir={tmp_path / 'cache'}",
                    "trainer.supervised.epochs=1", "trainer.supervised.windows_per_epoch=256",
                    "trainer.supervised.sequence_length=30", "trainer.supervised.validation_windows=128",
                    "trainer.supervised.buffer_samples=[20,200]", "trainer.evaluation.buffer_samples=[200]",

@@ -187,3 +187,14 @@ def test_extra_data_joins_each_dataset_split_by_its_own_split():
     assert not any((a.positions == b.positions).all() for a in base["train"] for b in more["train"]
                    if a.positions.shape == b.positions.shape)  # another seed, other trajectories
     assert len(training_splits(compose_config("data=tiny"))["train"]) == len(base["train"])
+
+
+def test_a_broken_extra_dataset_is_named_by_its_own_key():
+    from phase_rl.errors import PhaseRLError
+    from phase_rl.trainers.supervised import training_splits
+    from tests.test_cli import compose_config
+
+    cfg = compose_config("data=tiny", "+data@trainer.supervised.extra_data.wide=synthetic_wide",
+                         "trainer.supervised.extra_data.wide.synthetic.groups=2")
+    with pytest.raises(PhaseRLError, match=r"^trainer\.supervised\.extra_data\.wide\.synthetic\.sinusoidal_groups: "):
+        training_splits(cfg)

@@ -19,6 +19,7 @@ import json
 import math
 import warnings
 from collections import Counter
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -178,14 +179,35 @@ def load_synthetic(cfg: SyntheticConfig, cache_dir: str | Path | None) -> list[T
     return trajectories
 
 
+def check_dataset(cfg: DataConfig | Any) -> None:
+    """The one-line error of a ``data`` config that cannot give a dataset, before any is made."""
+    data = _to_dataclass(cfg, DataConfig, "data")
+    if data.source == "synthetic":
+        synthetic.check_config(data.synthetic)
+    elif not Path(data.source).expanduser().exists():
+        raise PhaseRLError(f"data.source: {Path(data.source).expanduser()} does not exist "
+                           "(a recording, a folder of recordings, or 'synthetic')")
+
+
+@contextmanager
+def errors_named(key: str):
+    """Errors about a ``data`` config name ``key`` instead (a dataset configured under another key)."""
+    try:
+        yield
+    except PhaseRLError as error:
+        text = str(error)
+        if key == "data" or not text.startswith("data"):
+            raise
+        raise PhaseRLError(key + text[len("data"):]) from None
+
+
 def load_dataset(cfg: DataConfig | Any) -> list[Trajectory]:
     """All trajectories of ``data`` (a DataConfig, or the ``data`` node of a Hydra config)."""
     data = _to_dataclass(cfg, DataConfig, "data")
+    check_dataset(data)
     if data.source == "synthetic":
         return load_synthetic(data.synthetic, data.cache_dir)
     path = Path(data.source).expanduser()
-    if not path.exists():
-        raise PhaseRLError(f"data.source: {path} does not exist (a recording, a folder of recordings, or 'synthetic')")
     from phase_rl.data import recordings
 
     if path.is_dir():

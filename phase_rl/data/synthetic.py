@@ -95,7 +95,7 @@ def _is_coupled(name: str) -> bool:
     )
 
 
-def _check(cfg: SyntheticConfig) -> None:
+def check_config(cfg: SyntheticConfig) -> None:
     def pair(key: str, low: float = 0.0) -> None:
         value = getattr(cfg, key)
         if len(value) != 2 or not (low <= value[0] <= value[1]):
@@ -861,7 +861,7 @@ def generate(cfg: SyntheticConfig | None = None) -> list[Trajectory]:
     +PC1) and the ground-truth parameters it was drawn with.
     """
     cfg = cfg if cfg is not None else SyntheticConfig()
-    _check(cfg)
+    check_config(cfg)
     rate = float(cfg.rate)
     burn = int(round(BURN_IN_S * rate))
     n_p = cfg.participants

@@ -133,12 +133,12 @@ def stop_masks(trajectories: list[Trajectory], length: int, after_samples: int) 
 
 
 def budget_sets(cfg: DictConfig) -> dict[str, list[Trajectory]]:
-    """The sets of ``condition_budget.sets``: ``val`` (the run's data's validation split), ``ood``."""
+    """The sets of ``condition_budget.sets``: ``val`` and ``test`` (the run's data's splits), ``ood``."""
     bcfg = cfg.condition_budget
     sets = {}
     for name in bcfg.sets:
-        if name == "val":
-            sets["val"] = split_dataset(load_dataset(cfg.data), cfg.data.split)["val"]
+        if name in ("val", "test"):
+            sets[name] = split_dataset(load_dataset(cfg.data), cfg.data.split)[name]
         else:
             sets["ood"] = generate_out_of_family(OmegaConf.to_object(bcfg.ood))
         if bcfg.max_trajectories:
@@ -285,8 +285,9 @@ def check_budget_config(cfg: DictConfig) -> None:
         raise PhaseRLError(f"condition_budget.calibration_samples: must be >= 1 or null, got {bcfg.calibration_samples}")
     if bcfg.after_stop_s < 0:
         raise PhaseRLError(f"condition_budget.after_stop_s: must be >= 0, got {bcfg.after_stop_s}")
-    if "val" in bcfg.sets and cfg.data.source != "synthetic":
-        raise PhaseRLError(f"data.source: the val set's condition tags come from the synthetic generator, got {cfg.data.source!r}")
+    if {"val", "test"} & set(bcfg.sets) and cfg.data.source != "synthetic":
+        raise PhaseRLError(f"data.source: the val and test sets' condition tags come from the synthetic generator, "
+                           f"got {cfg.data.source!r}")
 
 
 def evaluate_condition_budget(cfg: DictConfig, run: Run) -> dict:

@@ -9,10 +9,11 @@ from phase_rl.data.config import OutOfFamilyConfig
 
 
 class BudgetSet(StrEnum):
-    """The sets the condition budget scores: the run's validation split and the out-of-family test set."""
+    """The sets the condition budget scores: the run's validation and test splits, the out-of-family test set."""
 
     val = "val"
     ood = "ood"
+    test = "test"
 
 
 @dataclass
@@ -24,7 +25,7 @@ class ConditionBudgetConfig:
     # reference of the paired differences; empty: trainer.evaluation.checkpoint, else this
     # run's, else the shipped one
     checkpoints: list[str] = field(default_factory=list)
-    sets: list[BudgetSet] = field(default_factory=lambda: list(BudgetSet))
+    sets: list[BudgetSet] = field(default_factory=lambda: [BudgetSet.val, BudgetSet.ood])
     calibration_samples: int | None = 200  # the buffer (estimate's default); null: the whole trajectory
     after_stop_s: float = 2.0  # the samples scored as "after a stop"
     resamples: int = 10_000  # bootstrap resamples of participants

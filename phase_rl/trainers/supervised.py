@@ -20,7 +20,12 @@ from omegaconf import DictConfig
 from torchrl.record.loggers import get_logger
 from tqdm import tqdm
 
-from phase_rl.data.dataset import load_dataset, split_dataset
+from phase_rl.data.dataset import (
+    check_dataset,
+    errors_named,
+    load_dataset,
+    split_dataset,
+)
 from phase_rl.data.windows import LabelledBatch, gather_windows, window_indices
 from phase_rl.errors import CheckpointError, PhaseRLError
 from phase_rl.modules.lstm import (
@@ -157,8 +162,15 @@ def window_loss(estimator: TrainedEstimator, batch: TrainingBatch, kind: str) ->
 def training_splits(cfg: DictConfig) -> dict[str, list]:
     """The train and val trajectories of ``data`` and of every ``trainer.supervised.extra_data``
     entry, each dataset split by its own ``split``, the lists joined in that order."""
-    datasets = [cfg.data, *cfg.trainer.supervised.extra_data.values()]
-    splits = [split_dataset(load_dataset(data), data.split) for data in datasets]
+    datasets = {"data": cfg.data, **{f"trainer.supervised.extra_data.{name}": data
+                                     for name, data in cfg.trainer.supervised.extra_data.items()}}
+    for key, data in datasets.items():  # every config checked before any dataset is made
+        with errors_named(key):
+            check_dataset(data)
+    splits = []
+    for key, data in datasets.items():
+        with errors_named(key):
+            splits.append(split_dataset(load_dataset(data), data.split))
     return {name: [t for split in splits for t in split[name]] for name in ("train", "val")}
 
 
