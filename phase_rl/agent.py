@@ -43,10 +43,12 @@ from phase_rl import cli
 from phase_rl.cli import option
 from phase_rl.errors import PhaseRLError
 from phase_rl.serving import BACKENDS
+from phase_rl.serving.pacing import Pacer
 
 SOURCES = ("file", "lsl", "stdin")
 POLICIES = ("dqn", "fixed", "kuramoto", "phase_locking")  # phase_rl.evaluation.agent_loop.POLICIES (checked there too)
 CHUNK = 256  # LSL samples pulled at most at once
+BUSY_WAIT_MS = 0.0  # the last ms before each sample is due, polled (docs/speed.md)
 LINGER_S = 0.25  # the outlet stays this long after the last sample, for its consumers
 
 
@@ -97,6 +99,8 @@ class AgentConfig:
     unit: str | None = option(None, "mm, cm or m of positions that state none (stdin: m by default)")
     rate: float | None = option(None, "rate (Hz) of an input that states none (LSL irregular, stdin, x,y,z files)")
     realtime: bool = option(False, "source=file: pace the replay at the recording's rate")
+    busy_wait_ms: float = option(BUSY_WAIT_MS, "lsl, realtime file replay: poll for the last ms before each sample is due "
+                                 "instead of sleeping (an awake core answers sooner; costs that share of a core)")
     zeros_are_gaps: bool = option(True, "lsl/stdin: a position of exactly (0, 0, 0) is an occluded marker")
     max_samples: int | None = option(None, "stop after this many input samples")
     duration_s: float | None = option(None, "stop after this many seconds")
@@ -132,6 +136,8 @@ def parse(argv: list[str]) -> AgentConfig:
                        ("motion.amplitude_m", cfg.motion.amplitude_m), ("phase_locking.tau_s", cfg.phase_locking.tau_s)):
         if value is not None and not value > 0:
             raise PhaseRLError(f"{key}={value}: must be positive")
+    if not cfg.busy_wait_ms >= 0:
+        raise PhaseRLError(f"busy_wait_ms={cfg.busy_wait_ms}: must be >= 0")
     if cfg.calibration.samples < 2:
         raise PhaseRLError(f"calibration.samples={cfg.calibration.samples}: must be >= 2")
     if cfg.min_participants < 1:
@@ -343,12 +349,11 @@ def run_file(cfg: AgentConfig, outputs: Outputs) -> tuple[Session, str]:
 
         pylsl = load_pylsl()
         session.outputs.open_outlet(pylsl, cfg.lsl.output or "phase_rl_agent", rate, "phase_rl", session_columns())
+    pacer = Pacer(rate, cfg.busy_wait_ms / 1e3)
     session.started = start = time.perf_counter()
     for k, position in enumerate(positions):
         if cfg.realtime:
-            delay = start + k / rate - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)
+            pacer.sleep_until(start + k / rate)
         session.step(position, k / rate, time.perf_counter())
         reason = session.stop_reason()
         if reason:
@@ -462,14 +467,16 @@ def run_lsl(cfg: AgentConfig, outputs: Outputs, ready=None) -> tuple[Session, st
         if ready is not None:
             ready(getattr(session.outputs, "info", None))
         buffer = np.empty((CHUNK, info.channel_count()), dtype=np.float64)
+        pacer, arrived = Pacer(rate, cfg.busy_wait_ms / 1e3), None
         session.started = time.perf_counter()
         while True:
             wanted = CHUNK if cfg.max_samples is None else min(CHUNK, cfg.max_samples - session.rows)
             try:
-                values, stamps = inlet.pull_chunk(timeout=0.1, max_samples=wanted, dest_obj=buffer, min_samples=1, as_numpy=True)
+                values, stamps = pacer.pull(inlet.pull_chunk, arrived, max_samples=wanted, dest_obj=buffer, min_samples=1,
+                                            as_numpy=True)
             except pylsl.util.LostError:
                 return session, "input stream lost"
-            arrived = time.perf_counter()
+            arrived = time.perf_counter()  # the next chunk is due a period after this one
             positions = session.loop.stream.positions(values[: len(stamps)])
             for position, stamp in zip(positions, stamps):
                 session.step(position, float(stamp), arrived, stamp=float(stamp))

@@ -20,6 +20,12 @@ from phase_rl.evaluation.agent_loop import (
     TrainedAgent,
 )
 from phase_rl.evaluation.controllers import PhaseLockingController
+from phase_rl.modules.qnet import (
+    greedy_numpy,
+    load_agent,
+    make_qvalue_actor,
+    shipped_checkpoint,
+)
 from phase_rl.serving.inputs import PhaseStream, channel_layout
 from phase_rl.serving.online import OnlinePhaseEstimator
 from phase_rl.signal.circular import (
@@ -97,10 +103,40 @@ def test_phase_locking_act_gives_the_tensordict_forwards_actions():
     assert by_act._group is None
 
 
+@pytest.mark.parametrize("group", ["group1", "group2"])
+def test_the_numpy_greedy_action_is_the_qvalue_actors(group):
+    """On observations over the whole range the agent meets, the numpy forward picks the action the
+    TorchRL QValueActor picks (its Q-values to float32 rounding)."""
+    actor = load_agent(shipped_checkpoint(group))
+    greedy = greedy_numpy(actor.module[0].module)
+    rng = np.random.default_rng(2)
+    observations = np.stack([rng.uniform(-math.pi, math.pi, 4000), rng.uniform(0, 1, 4000), rng.uniform(0, 8, 4000)], 1)
+    with torch.no_grad():
+        td = actor(TensorDict({"observation": torch.as_tensor(observations, dtype=torch.float32)}, batch_size=[4000]))
+    values = td["action_value"].numpy()
+    top2 = np.sort(values, -1)[:, -2:]
+    clear = top2[:, 1] - top2[:, 0] > 1e-5  # not a near-tie, where rounding may pick either
+    got = np.array([greedy(o) for o in observations])
+    want = td["action"].numpy() if td["action"].ndim == 1 else td["action"].numpy().argmax(-1)
+    assert clear.mean() > 0.99 and len(set(got)) >= 3
+    np.testing.assert_array_equal(got[clear], want[clear])
+
+
+def test_the_numpy_greedy_action_refuses_other_layers():
+    actor = make_qvalue_actor(11)
+    actor.module[0].module[1] = torch.nn.Tanh()
+    with pytest.raises(ValueError, match="Tanh"):
+        greedy_numpy(actor.module[0].module)
+
+
 class TorchFormulation(AgentController):
     """The controller's per-sample maths with the torch functions (the formulation of commit
     30925fe, the float64 one): a TensorDict for the phase locking, torch order parameter, wrap and
-    sync observation."""
+    sync observation, the QValueActor's network in torch."""
+
+    def __init__(self, trained, participants, settings):
+        super().__init__(trained, participants, settings)
+        self._qnet = load_agent(trained.path, actions=self.env.action_values).module[0].module if settings.policy == "dqn" else None
 
     def step(self, phases, measured):
         following = self._presence(np.asarray(phases, dtype=np.float64), np.asarray(measured, dtype=bool))

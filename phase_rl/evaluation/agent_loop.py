@@ -34,7 +34,12 @@ import torch
 from phase_rl.envs.kuramoto import KuramotoEnv
 from phase_rl.errors import PhaseRLError
 from phase_rl.evaluation.controllers import PhaseLockingController
-from phase_rl.modules.qnet import load_agent, read_checkpoint, shipped_checkpoint
+from phase_rl.modules.qnet import (
+    greedy_numpy,
+    load_agent,
+    read_checkpoint,
+    shipped_checkpoint,
+)
 from phase_rl.serving.inputs import RATE_TOLERANCE, PhaseStream
 from phase_rl.signal.circular import order_parameter_numpy, wrap_numpy
 from phase_rl.signal.motion import ellipse_from_phase_numpy, reference_parameters
@@ -121,7 +126,7 @@ class AgentController:
     ``step(phases [n], measured [n])`` at the estimator's rate, which must be the trained env's
     1 / dt. ``warn(sample, message)`` is told when participants leave or come back and when the
     agent falls back to, or leaves, its default frequency. Per sample it works on numpy arrays and
-    floats; torch runs only the Q-network (on decision samples) and the coupled agent's integrator.
+    floats (the Q-network too: :func:`greedy_numpy`); torch runs only the coupled agent's integrator.
     """
 
     def __init__(self, trained: TrainedAgent, participants: int, settings: AgentSettings,
@@ -138,7 +143,8 @@ class AgentController:
         self.default_frequency = float(frequency)
         self.lost_after = max(1, round(settings.lost_after_s / self.env.dt))
         self._actions = np.asarray(self.env.action_values, dtype=np.float64)
-        self._qnet = load_agent(trained.path, actions=self.env.action_values).module[0].module if settings.policy == "dqn" else None
+        self._greedy = greedy_numpy(load_agent(trained.path, actions=self.env.action_values).module[0].module) \
+            if settings.policy == "dqn" else None
         self._locking = PhaseLockingController(self.env.action_values, -1, self.env.dt, gain=settings.phase_locking_gain,
                                                tau_s=settings.phase_locking_tau_s) if settings.policy == "phase_locking" else None
         self.phase, self.omega = 0.0, self.default_frequency
@@ -188,10 +194,8 @@ class AgentController:
         index = None
         if self._locking is not None:
             index = self._locking.act(group, self.omega, restart=self._locked_for == 0)
-        elif self._qnet is not None and decision:
-            observation = sync_observation_numpy(group, np.full_like(group, self.omega), -1).astype(np.float32)
-            with torch.inference_mode():  # the QValueActor's greedy action: argmax of the network's Q-values
-                index = int(self._qnet(torch.from_numpy(observation)).argmax(-1))
+        elif self._greedy is not None and decision:  # the QValueActor's greedy action
+            index = self._greedy(sync_observation_numpy(group, np.full_like(group, self.omega), -1))
         if decision and index is not None:
             self.omega = min(max(self.omega + float(self._actions[index]), self.env.omega_min), self.env.omega_max)
             self.decisions += 1

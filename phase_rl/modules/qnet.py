@@ -7,10 +7,11 @@ the name and config of the env it was trained on, and the trainer config.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 from torchrl.data import Categorical
@@ -50,6 +51,27 @@ def make_qvalue_actor(
     if spec is None:
         spec = Categorical(n_actions)
     return QValueActor(net, in_keys=[in_key], spec=spec, action_space="categorical")
+
+
+def greedy_numpy(qnet: nn.Module) -> Callable[[np.ndarray], int]:
+    """The greedy action (argmax of the Q-values) of the network of :func:`make_qnet` (Linear
+    layers and ReLUs) on one observation ``[3]``, computed in numpy float32 from its weights:
+    the live agent's decision without torch's per-operation dispatch, which a live loop pays on
+    cold caches (docs/speed.md). It agrees with ``qnet(observation).argmax(-1)`` (tested)."""
+    layers = [(m.weight.detach().cpu().numpy().T.copy(), m.bias.detach().cpu().numpy().copy())
+              for m in qnet.modules() if isinstance(m, nn.Linear)]
+    others = {type(m) for m in qnet.modules() if not list(m.children())} - {nn.Linear, nn.ReLU}
+    if others:
+        raise ValueError(f"greedy_numpy: the network has {sorted(t.__name__ for t in others)} layers; only Linear and ReLU")
+    *hidden, (last_weight, last_bias) = layers
+
+    def greedy(observation: np.ndarray) -> int:
+        x = np.asarray(observation, dtype=np.float32)
+        for weight, bias in hidden:
+            x = np.maximum(x @ weight + bias, 0.0)
+        return int(np.argmax(x @ last_weight + last_bias))
+
+    return greedy
 
 
 def save_agent(path: str | Path, actor: QValueActor, *, actions: Sequence[float], hidden_sizes: Sequence[int],
