@@ -43,12 +43,11 @@ from phase_rl import cli
 from phase_rl.cli import option
 from phase_rl.errors import PhaseRLError
 from phase_rl.serving import BACKENDS
-from phase_rl.serving.pacing import Pacer
+from phase_rl.serving.pacing import BUSY_WAIT_MS, Pacer, check_busy_wait
 
 SOURCES = ("file", "lsl", "stdin")
 POLICIES = ("dqn", "fixed", "kuramoto", "phase_locking")  # phase_rl.evaluation.agent_loop.POLICIES (checked there too)
 CHUNK = 256  # LSL samples pulled at most at once
-BUSY_WAIT_MS = 0.0  # the last ms before each sample is due, polled (docs/speed.md)
 LINGER_S = 0.25  # the outlet stays this long after the last sample, for its consumers
 
 
@@ -136,8 +135,7 @@ def parse(argv: list[str]) -> AgentConfig:
                        ("motion.amplitude_m", cfg.motion.amplitude_m), ("phase_locking.tau_s", cfg.phase_locking.tau_s)):
         if value is not None and not value > 0:
             raise PhaseRLError(f"{key}={value}: must be positive")
-    if not cfg.busy_wait_ms >= 0:
-        raise PhaseRLError(f"busy_wait_ms={cfg.busy_wait_ms}: must be >= 0")
+    check_busy_wait(cfg.busy_wait_ms)
     if cfg.calibration.samples < 2:
         raise PhaseRLError(f"calibration.samples={cfg.calibration.samples}: must be >= 2")
     if cfg.min_participants < 1:

@@ -12,10 +12,20 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 
+from phase_rl.errors import PhaseRLError
+
+#: ``busy_wait_ms`` of ``python -m phase_rl.stream`` and ``python -m phase_rl.agent`` (docs/speed.md).
+BUSY_WAIT_MS = 0.0
 #: Polling stops this many periods after a sample was due (a stalled stream is waited for asleep).
 POLL_PERIODS = 2.0
 #: How long one blocking wait for a stalled stream lasts (s).
 BLOCKING_TIMEOUT_S = 0.1
+
+
+def check_busy_wait(busy_wait_ms: float) -> None:
+    """The CLIs' one-line error of a bad ``busy_wait_ms``."""
+    if not busy_wait_ms >= 0:
+        raise PhaseRLError(f"busy_wait_ms={busy_wait_ms}: must be >= 0")
 
 
 class Pacer:
