@@ -43,7 +43,6 @@ from phase_rl import cli
 from phase_rl.cli import option
 from phase_rl.errors import PhaseRLError
 from phase_rl.serving import BACKENDS
-from phase_rl.serving.pacing import BUSY_WAIT_MS, Pacer, check_busy_wait
 
 SOURCES = ("file", "lsl", "stdin")
 POLICIES = ("dqn", "fixed", "kuramoto", "phase_locking")  # phase_rl.evaluation.agent_loop.POLICIES (checked there too)
@@ -98,8 +97,6 @@ class AgentConfig:
     unit: str | None = option(None, "mm, cm or m of positions that state none (stdin: m by default)")
     rate: float | None = option(None, "rate (Hz) of an input that states none (LSL irregular, stdin, x,y,z files)")
     realtime: bool = option(False, "source=file: pace the replay at the recording's rate")
-    busy_wait_ms: float = option(BUSY_WAIT_MS, "lsl, realtime file replay: poll for the last ms before each sample is due "
-                                 "instead of sleeping (an awake core answers sooner; costs that share of a core)")
     zeros_are_gaps: bool = option(True, "lsl/stdin: a position of exactly (0, 0, 0) is an occluded marker")
     max_samples: int | None = option(None, "stop after this many input samples")
     duration_s: float | None = option(None, "stop after this many seconds")
@@ -135,7 +132,6 @@ def parse(argv: list[str]) -> AgentConfig:
                        ("motion.amplitude_m", cfg.motion.amplitude_m), ("phase_locking.tau_s", cfg.phase_locking.tau_s)):
         if value is not None and not value > 0:
             raise PhaseRLError(f"{key}={value}: must be positive")
-    check_busy_wait(cfg.busy_wait_ms)
     if cfg.calibration.samples < 2:
         raise PhaseRLError(f"calibration.samples={cfg.calibration.samples}: must be >= 2")
     if cfg.min_participants < 1:
@@ -347,11 +343,12 @@ def run_file(cfg: AgentConfig, outputs: Outputs) -> tuple[Session, str]:
 
         pylsl = load_pylsl()
         session.outputs.open_outlet(pylsl, cfg.lsl.output or "phase_rl_agent", rate, "phase_rl", session_columns())
-    pacer = Pacer(rate, cfg.busy_wait_ms / 1e3)
     session.started = start = time.perf_counter()
     for k, position in enumerate(positions):
         if cfg.realtime:
-            pacer.sleep_until(start + k / rate)
+            delay = start + k / rate - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
         session.step(position, k / rate, time.perf_counter())
         reason = session.stop_reason()
         if reason:
@@ -465,16 +462,14 @@ def run_lsl(cfg: AgentConfig, outputs: Outputs, ready=None) -> tuple[Session, st
         if ready is not None:
             ready(getattr(session.outputs, "info", None))
         buffer = np.empty((CHUNK, info.channel_count()), dtype=np.float64)
-        pacer, arrived = Pacer(rate, cfg.busy_wait_ms / 1e3), None
         session.started = time.perf_counter()
         while True:
             wanted = CHUNK if cfg.max_samples is None else min(CHUNK, cfg.max_samples - session.rows)
             try:
-                values, stamps = pacer.pull(inlet.pull_chunk, arrived, max_samples=wanted, dest_obj=buffer, min_samples=1,
-                                            as_numpy=True)
+                values, stamps = inlet.pull_chunk(timeout=0.1, max_samples=wanted, dest_obj=buffer, min_samples=1, as_numpy=True)
             except pylsl.util.LostError:
                 return session, "input stream lost"
-            arrived = time.perf_counter()  # the next chunk is due a period after this one
+            arrived = time.perf_counter()
             positions = session.loop.stream.positions(values[: len(stamps)])
             for position, stamp in zip(positions, stamps):
                 session.step(position, float(stamp), arrived, stamp=float(stamp))

@@ -54,7 +54,6 @@ from phase_rl.serving.inputs import (
     load_pylsl,
     resolve_input,
 )
-from phase_rl.serving.pacing import BUSY_WAIT_MS, Pacer, check_busy_wait
 
 #: Samples pulled from the inlet at most at once.
 CHUNK = 256
@@ -91,8 +90,6 @@ class StreamConfig:
     checkpoint: str | None = option(None, "estimator checkpoint; null: the one shipped with phase_rl")
     calibration: CalibrationOptions = field(default_factory=CalibrationOptions)
     zeros_are_gaps: bool = option(True, "a position of exactly (0, 0, 0) is an occluded marker")
-    busy_wait_ms: float = option(BUSY_WAIT_MS, "lsl: poll for the last ms before each sample is due instead of sleeping "
-                                 "(an awake core answers sooner; costs that share of a core)")
     max_samples: int | None = option(None, "stop after this many input samples")
     duration_s: float | None = option(None, "stop after this many seconds")
     header: bool = option(True, "stdin: write a header line first")
@@ -129,7 +126,6 @@ def parse(argv: list[str]) -> StreamConfig:
         value = getattr(cfg, key)
         if value is not None and not value > 0:
             raise PhaseRLError(f"{key}={value}: must be positive")
-    check_busy_wait(cfg.busy_wait_ms)
     if cfg.lsl.timeout_s < 0:
         raise PhaseRLError(f"lsl.timeout_s={cfg.lsl.timeout_s}: must be >= 0")
     if cfg.markers is not None and len(set(cfg.markers)) != len(cfg.markers):
@@ -315,15 +311,13 @@ def run_lsl(cfg: StreamConfig, ready=None) -> str:
     buffer = np.empty((CHUNK, info.channel_count()), dtype=inlet.np_dtype if hasattr(inlet, "np_dtype") else np.float64)
     width = stream.n * (2 if cfg.lsl.valid_channels else 1)
     sample = np.empty((1, width), dtype=np.float32)
-    pacer, arrived = Pacer(rate, cfg.busy_wait_ms / 1e3), None
     started = stream.started = time.perf_counter()
     reason = None
     try:
         while reason is None:
             wanted = CHUNK if cfg.max_samples is None else min(CHUNK, cfg.max_samples - stream.samples)
             try:
-                values, stamps = pacer.pull(inlet.pull_chunk, arrived, max_samples=wanted, dest_obj=buffer, min_samples=1,
-                                            as_numpy=True)
+                values, stamps = inlet.pull_chunk(timeout=0.1, max_samples=wanted, dest_obj=buffer, min_samples=1, as_numpy=True)
             except pylsl.util.LostError:
                 reason = "input stream lost"
                 break

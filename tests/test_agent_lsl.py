@@ -37,8 +37,7 @@ def rows(path: Path) -> list[list[str]]:
         return list(csv.reader(handle))
 
 
-@pytest.mark.parametrize("busy_wait_ms", [0.0, 2.0])
-def test_lsl_loopback_equals_the_file_replay(pylsl, tmp_path, busy_wait_ms):
+def test_lsl_loopback_equals_the_file_replay(pylsl, tmp_path):
     markers = list_markers(GROUP)
     positions = np.concatenate([read_recording(GROUP, marker=m).positions for m in markers], 1)[:SAMPLES]  # [T, 21] m
     name = f"group_{uuid.uuid4().hex[:12]}"
@@ -46,7 +45,7 @@ def test_lsl_loopback_equals_the_file_replay(pylsl, tmp_path, busy_wait_ms):
     live_csv, file_csv = tmp_path / "lsl.csv", tmp_path / "file.csv"
     process = subprocess.Popen(
         [sys.executable, "-m", "phase_rl.agent", "source=lsl", f"lsl.name={name}", "lsl.timeout_s=60",
-         f"max_samples={SAMPLES}", f"output={live_csv}", "backend=torch", f"busy_wait_ms={busy_wait_ms}"],
+         f"max_samples={SAMPLES}", f"output={live_csv}", "backend=torch"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     try:

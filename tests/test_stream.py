@@ -179,7 +179,6 @@ def test_options_are_checked():
         (["source=file"], "must be lsl or stdin"),
         (["source=lsl", "calibration.samples=null"], "calibration.samples=null"),
         (["source=lsl", "lsl.nmae=x"], "nmae"),
-        (["source=lsl", "busy_wait_ms=-1"], "busy_wait_ms=-1.0: must be >= 0"),
     ]:
         with pytest.raises(PhaseRLError, match=words):
             parse(argv)
@@ -210,16 +209,14 @@ def pull(pylsl, inlet, count, timeout=60.0):
     return np.asarray(samples, dtype=np.float64), np.asarray(stamps)
 
 
-@pytest.mark.parametrize("busy_wait_ms", [0.0, 2.0])
-def test_lsl_replay_equals_estimate(pylsl, recording, online, busy_wait_ms):
+def test_lsl_replay_equals_estimate(pylsl, recording, online):
     positions, _ = recording
     name = f"mocap_{uuid.uuid4().hex[:12]}"
     mm = np.concatenate([positions[m] for m in MARKERS], 1).astype(np.float32) * np.float32(1000.0)  # [T, 9]
     outlet = mocap_outlet(pylsl, name, MARKERS)
     process = subprocess.Popen(
         [sys.executable, "-m", "phase_rl.stream", "source=lsl", f"lsl.name={name}", "lsl.timeout_s=60",
-         "markers=[HAN2,HAN1]", f"calibration.samples={SAMPLES}", f"max_samples={len(mm)}", "backend=torch",
-         f"busy_wait_ms={busy_wait_ms}"],
+         "markers=[HAN2,HAN1]", f"calibration.samples={SAMPLES}", f"max_samples={len(mm)}", "backend=torch"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     try:

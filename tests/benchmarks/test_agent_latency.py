@@ -28,7 +28,6 @@ from phase_rl.evaluation.agent_loop import (
 )
 from phase_rl.serving.inputs import PhaseStream, channel_layout
 from phase_rl.serving.online import OnlinePhaseEstimator
-from phase_rl.serving.pacing import Pacer
 
 pytestmark = pytest.mark.benchmark
 N = 7
@@ -84,14 +83,15 @@ def _bodies(backend: str, rate: float):
     return stream_body, agent_body, iter(np.tile(values[int(3 * rate):], (3, 1)))
 
 
-def _paced(body, rows, pacer: Pacer, rounds: int) -> np.ndarray:
-    """Seconds per call of ``body``, one call per input period, waited for as the agent's
-    ``realtime=true`` replay waits (``Pacer.sleep_until``)."""
+def _paced(body, rows, rate: float, rounds: int) -> np.ndarray:
+    """Seconds per call of ``body``, one call per input period."""
     times = np.empty(rounds)
     next_at = time.perf_counter()
     for i in range(rounds):
-        next_at += pacer.period
-        pacer.sleep_until(next_at)
+        next_at += 1.0 / rate
+        delay = next_at - time.perf_counter()
+        if delay > 0:
+            time.sleep(delay)
         row = next(rows)
         start = time.perf_counter()
         body(row)
@@ -99,13 +99,11 @@ def _paced(body, rows, pacer: Pacer, rounds: int) -> np.ndarray:
     return times
 
 
-@pytest.mark.parametrize("busy_wait_ms", [0.0, 2.0])
 @pytest.mark.parametrize("rate", [100.0, 250.0])
 @pytest.mark.parametrize("backend", ["torch", "compile"])
-def test_agent_added_latency(benchmark, backend, rate, busy_wait_ms):
+def test_agent_added_latency(benchmark, backend, rate):
     _backend_or_skip(backend)
     stream_body, agent_body, rows = _bodies(backend, rate)
-    pacer = Pacer(rate, busy_wait_ms / 1e3)
     rounds = int(12 * rate)
     load_before = os.getloadavg()[0]
     measured = {}
@@ -113,8 +111,8 @@ def test_agent_added_latency(benchmark, backend, rate, busy_wait_ms):
     def run_once():  # interleaved in blocks, so that the load of the machine hits both alike
         stream_times, agent_times = [], []
         for _ in range(6):
-            stream_times.append(_paced(stream_body, rows, pacer, rounds // 6))
-            agent_times.append(_paced(agent_body, rows, pacer, rounds // 6))
+            stream_times.append(_paced(stream_body, rows, rate, rounds // 6))
+            agent_times.append(_paced(agent_body, rows, rate, rounds // 6))
         measured.update(stream=np.concatenate(stream_times) * 1e3, agent=np.concatenate(agent_times) * 1e3)
 
     benchmark.pedantic(run_once, rounds=1, iterations=1)
@@ -123,7 +121,7 @@ def test_agent_added_latency(benchmark, backend, rate, busy_wait_ms):
     benchmark.extra_info.update(stream_median_ms=s_median, stream_p99_ms=s_p99, agent_median_ms=a_median,
                                 agent_p99_ms=a_p99, ratio_median=a_median / s_median, load=load)
     verdict = "met" if a_p99 <= TARGET_MS else "MISSED"
-    print(f"\n{N} participants at {rate:g} Hz, backend={backend}, busy_wait_ms={busy_wait_ms:g}: estimator-only stream median {s_median:.3f} ms, "
+    print(f"\n{N} participants at {rate:g} Hz, backend={backend}: estimator-only stream median {s_median:.3f} ms, "
           f"p99 {s_p99:.3f} ms; agent (stream + agent, DQN) median {a_median:.3f} ms, p99 {a_p99:.3f} ms "
           f"[p99 target <= {TARGET_MS} ms: {verdict}]; agent / stream median {a_median / s_median:.2f} ({load})")
     assert np.isfinite(measured["agent"]).all() and len(measured["agent"]) == rounds // 6 * 6
