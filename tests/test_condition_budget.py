@@ -39,6 +39,12 @@ def test_conditions_follow_the_tags_and_plain_is_none_of_the_nuisances():
     assert "hesitations" not in flags  # a family only where every trajectory carries its tag
 
 
+def test_untagged_trajectories_are_scored_as_a_whole_only():
+    untagged = [Trajectory(positions=np.zeros((500, 3)), rate=100.0, group=1, participant=p, source="synthetic",
+                           extra={"frequency_hz": 0.8}) for p in (1, 2)]
+    assert set(cb.conditions(untagged)) == {"all", "frequency"}
+
+
 def test_an_untagged_axis_is_diagonal_by_the_balance_of_its_components():
     assert cb.is_diagonal({"axis": [0.70, 0.66, 0.27]}) and not cb.is_diagonal({"axis": [0.9, 0.42, 0.1]})
 

@@ -111,9 +111,11 @@ def plain(extra: dict) -> bool:
 
 def conditions(trajectories: list[Trajectory]) -> dict[str, dict[str, np.ndarray]]:
     """family -> condition -> member flags ``[N]``, for every family whose tag all trajectories carry;
-    ``all`` and ``plain`` first."""
+    ``all`` first, then ``plain`` (where the tags it reads are there)."""
     extras = [dict(t.extra, duration_s=t.duration) for t in trajectories]
-    out = {"all": {"all": np.ones(len(extras), dtype=bool)}, "plain": {"plain": np.array([plain(e) for e in extras])}}
+    out = {"all": {"all": np.ones(len(extras), dtype=bool)}}
+    if all("turn_dwell_s" in e and ("diagonal" in e or "axis" in e) for e in extras):
+        out["plain"] = {"plain": np.array([plain(e) for e in extras])}
     for family, (tag, members) in FAMILIES.items():
         if all(tag in e for e in extras):
             out[family] = {name: np.array([predicate(e) for e in extras]) for name, predicate in members.items()}
