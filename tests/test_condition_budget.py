@@ -101,8 +101,9 @@ def test_the_stage_scores_both_sets_by_condition_with_two_checkpoints(tmp_path):
     results = cb.evaluate_condition_budget(cfg, Run(dir=tmp_path))
     assert list(results["sets"]) == ["val", "ood"] and results["checkpoints"] == ["shipped", str(other)]
     for entry in results["sets"].values():
-        first = entry["cells"][0]
+        first, protocol = entry["cells"][:2]
         assert (first["family"], first["n_trajectories"]) == ("all", entry["n_trajectories"])
+        assert (protocol["family"], protocol["condition"], protocol["n_trajectories"]) == ("all", cb.PROTOCOL, entry["n_trajectories"])
         assert 0.0 < first["estimators"]["shipped"]["mean"] < np.pi
         for cell in entry["cells"]:  # the same weights: every paired difference is 0 (NaN: an empty cell)
             difference = cell["minus_shipped"][str(other)]["mean"]
@@ -115,6 +116,10 @@ def test_the_stage_scores_both_sets_by_condition_with_two_checkpoints(tmp_path):
     assert saved == json.loads((tmp_path / "condition_budget.json").read_text())
     assert (tmp_path / "figures" / "condition_budget.png").is_file()
     assert "| stop | stopped: still samples |" in (tmp_path / "condition_budget.md").read_text()
+    val = {c["condition"]: c["estimators"]["shipped"] for c in results["sets"]["val"]["cells"]}
+    assert val[cb.PROTOCOL]["mean"] != val["all"]["mean"]  # the stops' samples count in the protocol's score
+    ood = {c["condition"]: c["estimators"]["shipped"] for c in results["sets"]["ood"]["cells"]}
+    assert ood[cb.PROTOCOL]["mean"] == pytest.approx(ood["all"]["mean"], abs=1e-9)  # no stops there
 
 
 @pytest.mark.slow

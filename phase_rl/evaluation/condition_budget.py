@@ -55,6 +55,7 @@ log = logging.getLogger("phase_rl")
 
 DIAGONAL_BALANCE = 0.8  # an axis is diagonal when its second-largest lab component is >= this share of its largest
 STILL, AFTER = "stopped: still samples", "stopped: after resuming"
+PROTOCOL = "all samples, stops included (protocol §3)"
 Predicate = Callable[[dict], bool]
 
 
@@ -154,11 +155,15 @@ def trajectory_errors(estimator: TrainedEstimator, batch: LabelledBatch, masks: 
                       calibration_samples: int | None) -> dict[str, np.ndarray]:
     """Per mask name, the estimator's mean circular error per trajectory ``[N]`` on those samples,
     in the orientation it chose (:func:`orientation_free_error` over the ``moving`` samples, one
-    choice per trajectory for all its masks), and ``reversed`` ``[N]``: where that is labels + pi."""
+    choice per trajectory for all its masks), ``protocol`` ``[N]``: the protocol's score, over every
+    scored sample (moving and still) in the orientation that fits them best, and ``reversed``
+    ``[N]``: where the chosen orientation is labels + pi."""
     phases, _ = estimate_recording(estimator, batch.positions, calibration_samples)
     _, reversed_ = orientation_free_error(phases.double(), batch.labels, masks["moving"])
     error = circular_error(phases.double(), batch.labels + math.pi * reversed_.double().unsqueeze(-1))
-    return {**{name: per_trajectory_error(error, mask).numpy() for name, mask in masks.items()}, "reversed": reversed_.numpy()}
+    protocol, _ = orientation_free_error(phases.double(), batch.labels, masks["moving"] | masks["still"])
+    return {**{name: per_trajectory_error(error, mask).numpy() for name, mask in masks.items()},
+            "protocol": protocol.numpy(), "reversed": reversed_.numpy()}
 
 
 def scoring_masks(cfg: DictConfig, trajectories: list[Trajectory], batch: LabelledBatch) -> dict[str, torch.Tensor]:
@@ -219,6 +224,9 @@ def score_budget_set(cfg: DictConfig, trajectories: list[Trajectory], estimators
         for condition, member in members.items():
             moving = {name: e["moving"] for name, e in errors.items()}
             cells.append({"family": family, "condition": condition, **score_cell(moving, member, clusters, resamples, flips)})
+        if family == "all":  # every scored sample, the stops' included: the protocol's score (§3)
+            scored = {name: e["protocol"] for name, e in errors.items()}
+            cells.append({"family": "all", "condition": PROTOCOL, **score_cell(scored, members["all"], clusters, resamples, flips)})
         if family == "stop":
             stopped = members["with a stop: moving samples"]
             for condition, key in ((STILL, "still"), (AFTER, "after")):
