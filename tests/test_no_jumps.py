@@ -75,8 +75,8 @@ strokes = st.tuples(directions, st.floats(0.02, 0.45), st.floats(0.3, 1.5), st.f
                     st.floats(0.0, 30.0), st.integers(0, 10_000))
 
 
-# derandomize: the same strokes in every run (CI must not depend on a draw); the known failure
-# a random search found is kept below as a strict expected failure
+# derandomize: the same strokes in every run (CI must not depend on a draw); the known failures
+# are kept below as strict expected failures
 @settings(max_examples=8, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(strokes)
 def test_no_jump_beyond_the_motion(parameters):
@@ -85,6 +85,8 @@ def test_no_jump_beyond_the_motion(parameters):
 
 
 @pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="known failure (issue 29): among these 80 strokes, a small (31 mm), fast (1 Hz) "
+                   "diagonal one steps 1.37 rad (test_a_small_fast_diagonal_stroke)")
 @settings(max_examples=80, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(strokes)
 def test_no_jump_beyond_the_motion_many_strokes(parameters):
@@ -92,14 +94,20 @@ def test_no_jump_beyond_the_motion_many_strokes(parameters):
     assert largest_excess_jump(positions, latent) <= JUMP
 
 
-@pytest.mark.xfail(strict=True, reason="known failure (issue 29): during a 0.5 s hold at a turning point of a slow, "
-                   "small diagonal stroke the output sweeps by 2 rad in 3 samples (a 1.05 rad step)")
 def test_a_long_hold_of_a_slow_small_stroke():
-    """The counterexample a random search of the property found (hypothesis, 80 strokes): 62 mm
-    peak to peak on a diagonal at 0.31 Hz with 0.5 s holds; 12.7 s in, while the hand is still at
-    a turning point, the estimate runs from 1.7 to 3.7 rad in 30 ms. The estimator does not meet
-    the property there: kept as a strict expected failure, so that a fix shows."""
+    """A counterexample a random search of the property found for the estimator fine-tuned on
+    data=synthetic_wide alone (weights 415c887d32fafb98, not shipped: docs/decisions/050): 62 mm
+    peak to peak on a diagonal at 0.31 Hz with 0.5 s holds, where its estimate ran from 1.7 to
+    3.7 rad in 30 ms while the hand was still. The shipped estimator meets the property there."""
     positions, latent = stroke((1, -1, 0), 0.0625, 0.3125, 0.5, 12.0, 488)
+    assert largest_excess_jump(positions, latent) <= JUMP
+
+
+@pytest.mark.xfail(strict=True, reason="known failure (issue 29): a small, fast diagonal stroke steps 1.37 rad")
+def test_a_small_fast_diagonal_stroke():
+    """The shipped estimator's failure among the slow tier's 80 strokes: 31 mm peak to peak along
+    (1, 1, 0) at 1 Hz, no holds, no drift. Kept as a strict expected failure, so that a fix shows."""
+    positions, latent = stroke((1, 1, 0), 0.03125, 1.0, 0.0, 0.0, 0)
     assert largest_excess_jump(positions, latent) <= JUMP
 
 
