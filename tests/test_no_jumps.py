@@ -106,7 +106,9 @@ def test_a_long_hold_of_a_slow_small_stroke():
 @pytest.mark.xfail(strict=True, reason="known failure (issue 29): a small, fast diagonal stroke steps 1.37 rad")
 def test_a_small_fast_diagonal_stroke():
     """The shipped estimator's failure among the slow tier's 80 strokes: 31 mm peak to peak along
-    (1, 1, 0) at 1 Hz, no holds, no drift. Kept as a strict expected failure, so that a fix shows."""
+    (1, 1, 0) at 1 Hz, no holds, no drift. 0.64 s after its first output, the estimate, 2 rad
+    off until then, snaps onto the stroke's phase (a 1.37 rad step): a convergence step after
+    the 2 s buffer. Kept as a strict expected failure, so that a fix shows."""
     positions, latent = stroke((1, 1, 0), 0.03125, 1.0, 0.0, 0.0, 0)
     assert largest_excess_jump(positions, latent) <= JUMP
 
