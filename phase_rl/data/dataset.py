@@ -181,7 +181,10 @@ def load_synthetic(cfg: SyntheticConfig, cache_dir: str | Path | None) -> list[T
 
 def check_dataset(cfg: DataConfig | Any) -> None:
     """The one-line error of a ``data`` config that cannot give a dataset, before any is made."""
-    data = _to_dataclass(cfg, DataConfig, "data")
+    _check_data(_to_dataclass(cfg, DataConfig, "data"))
+
+
+def _check_data(data: DataConfig) -> None:
     if data.source == "synthetic":
         synthetic.check_config(data.synthetic)
     elif not Path(data.source).expanduser().exists():
@@ -196,7 +199,7 @@ def errors_named(key: str):
         yield
     except PhaseRLError as error:
         text = str(error)
-        if key == "data" or not text.startswith("data"):
+        if key == "data" or not text.startswith(("data.", "data:")):
             raise
         raise PhaseRLError(key + text[len("data"):]) from None
 
@@ -204,7 +207,7 @@ def errors_named(key: str):
 def load_dataset(cfg: DataConfig | Any) -> list[Trajectory]:
     """All trajectories of ``data`` (a DataConfig, or the ``data`` node of a Hydra config)."""
     data = _to_dataclass(cfg, DataConfig, "data")
-    check_dataset(data)
+    _check_data(data)
     if data.source == "synthetic":
         return load_synthetic(data.synthetic, data.cache_dir)
     path = Path(data.source).expanduser()

@@ -138,10 +138,11 @@ def stop_masks(trajectories: list[Trajectory], length: int, after_samples: int) 
 def budget_sets(cfg: DictConfig) -> dict[str, list[Trajectory]]:
     """The sets of ``condition_budget.sets``: ``val`` and ``test`` (the run's data's splits), ``ood``."""
     bcfg = cfg.condition_budget
+    splits = split_dataset(load_dataset(cfg.data), cfg.data.split) if {"val", "test"} & set(bcfg.sets) else {}
     sets = {}
     for name in bcfg.sets:
         if name in ("val", "test"):
-            sets[name] = split_dataset(load_dataset(cfg.data), cfg.data.split)[name]
+            sets[name] = splits[name]
         else:
             sets["ood"] = generate_out_of_family(OmegaConf.to_object(bcfg.ood))
         if bcfg.max_trajectories:
@@ -158,10 +159,10 @@ def trajectory_errors(estimator: TrainedEstimator, batch: LabelledBatch, masks: 
     choice per trajectory for all its masks), ``protocol`` ``[N]``: the protocol's score, over every
     scored sample (moving and still) in the orientation that fits them best, and ``reversed``
     ``[N]``: where the chosen orientation is labels + pi."""
-    phases, _ = estimate_recording(estimator, batch.positions, calibration_samples)
-    _, reversed_ = orientation_free_error(phases.double(), batch.labels, masks["moving"])
-    error = circular_error(phases.double(), batch.labels + math.pi * reversed_.double().unsqueeze(-1))
-    protocol, _ = orientation_free_error(phases.double(), batch.labels, masks["moving"] | masks["still"])
+    phases = estimate_recording(estimator, batch.positions, calibration_samples)[0].double()
+    _, reversed_ = orientation_free_error(phases, batch.labels, masks["moving"])
+    error = circular_error(phases, batch.labels + math.pi * reversed_.double().unsqueeze(-1))
+    protocol, _ = orientation_free_error(phases, batch.labels, masks["moving"] | masks["still"])
     return {**{name: per_trajectory_error(error, mask).numpy() for name, mask in masks.items()},
             "protocol": protocol.numpy(), "reversed": reversed_.numpy()}
 
@@ -219,10 +220,10 @@ def score_budget_set(cfg: DictConfig, trajectories: list[Trajectory], estimators
     errors = {name: trajectory_errors(e, batch, masks, bcfg.calibration_samples) for name, e in estimators.items()}
     clusters, resamples = participants(trajectories), int(bcfg.resamples)
     flips = {name: e["reversed"] for name, e in errors.items()}
+    moving = {name: e["moving"] for name, e in errors.items()}
     cells = []
     for family, members in conditions(trajectories).items():
         for condition, member in members.items():
-            moving = {name: e["moving"] for name, e in errors.items()}
             cells.append({"family": family, "condition": condition, **score_cell(moving, member, clusters, resamples, flips)})
         if family == "all":  # every scored sample, the stops' included: the protocol's score (§3)
             scored = {name: e["protocol"] for name, e in errors.items()}
