@@ -1,6 +1,7 @@
 """The docs, configs, code and shipped checkpoints speak of versions, commits and dates, not of
-the project's history by ordinal ("the seventh session", "since the thirteenth"); the decision
-records stay one screen each. docs/results.md is checked by a test of its own."""
+the project's history counted by ordinals (the patterns below, and the strings that test them,
+are what is refused); the decision records stay one screen each. docs/results.md is checked by
+a test of its own."""
 
 from __future__ import annotations
 
