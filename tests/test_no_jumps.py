@@ -14,6 +14,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from scipy.stats import binomtest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -29,15 +30,28 @@ def held_phase(seconds: float, frequency: float, hold_s: float) -> np.ndarray:
     """A latent phase ``[T]`` advancing at ``frequency`` that holds ``hold_s`` at each turning
     point (a multiple of pi)."""
     step, hold = 2 * math.pi * frequency / RATE, int(round(hold_s * RATE))
-    phase, wait, values = 0.0, hold, []
+    phase, wait, turns, values = 0.0, hold, 0, []
     for _ in range(int(seconds * RATE)):
         values.append(phase)
         if wait > 0:
             wait -= 1
             continue
-        turn = (math.floor(phase / math.pi) + 1) * math.pi
-        phase, wait = (turn, hold) if phase + step >= turn else (phase + step, 0)
+        turn = (turns + 1) * math.pi  # counted, not floor(phase / pi): 11 pi / pi rounds below 11
+        if phase + step >= turn:
+            phase, wait, turns = turn, hold, turns + 1
+        else:
+            phase += step
     return np.asarray(values)
+
+
+def test_the_strokes_keep_moving():
+    """The latent phase passes every turning point (it once stuck at the 11th, a rounding of
+    floor(11 pi / pi) to 10), holding at each for the hold and no longer."""
+    phase = held_phase(20.0, 1.0, 0.1)  # half cycles of 50 samples, holds of 10: 2000 / 60 of them
+    assert phase[-1] >= 33 * math.pi
+    still = np.flatnonzero(np.diff(phase) == 0)
+    holds = np.split(still, np.flatnonzero(np.diff(still) > 1) + 1)
+    assert len(holds) == 34 and all(len(hold) == 10 for hold in holds)
 
 
 def stroke(direction, amplitude_pp: float, frequency: float, hold_s: float, drift_mm: float, seed: int):
@@ -54,22 +68,40 @@ def stroke(direction, amplitude_pp: float, frequency: float, hold_s: float, drif
     return positions + rng.normal(0, 5e-4, positions.shape), phase
 
 
-def largest_excess_jump(positions: np.ndarray, latent: np.ndarray) -> float:
+def largest_excess_jump(positions: np.ndarray, latent: np.ndarray, online: OnlinePhaseEstimator = ONLINE) -> float:
     """The largest step of the estimate beyond the latent phase's step, over consecutive measured samples."""
-    estimate = ONLINE.estimate(positions)
-    both = ONLINE.measured[1:] & ONLINE.measured[:-1]
+    estimate = online.estimate(positions)
+    both = online.measured[1:] & online.measured[:-1]
     assert both.sum() > len(positions) // 2, "the estimator measured most of the recording"
     jumps = np.abs(np.angle(np.exp(1j * np.diff(estimate))))
     motion = np.abs(np.diff(latent))
     largest = float((jumps - motion)[both].max())
-    counted = excess_jumps(torch.from_numpy(estimate), torch.from_numpy(latent), torch.from_numpy(ONLINE.measured), JUMP)
+    counted = excess_jumps(torch.from_numpy(estimate), torch.from_numpy(latent), torch.from_numpy(online.measured), JUMP)
     assert (int(counted) > 0) == (largest > JUMP)  # the report's count (phase_rl.signal.circular) agrees
     return largest
 
 
+DIAGONALS = [(1, 1, 0), (1, -1, 0), (0, 1, -1), (1, 1, 1), (-1, 1, 1), (1, 0.98, 0.05)]
+
+
+def stroke_census(count: int, seed: int) -> list[tuple]:
+    """``count`` stroke parameters drawn like ``strokes`` below, from numpy's generator (fresh
+    draws, independent of Hypothesis'): record 052's census."""
+    rng = np.random.default_rng(seed)
+    drawn = []
+    for _ in range(count):
+        direction = DIAGONALS[rng.integers(len(DIAGONALS))] if rng.random() < 0.5 else None
+        while direction is None:
+            candidate = tuple(rng.uniform(-1, 1, 3))
+            direction = candidate if np.linalg.norm(candidate) > 0.2 else None
+        drawn.append((direction, rng.uniform(0.02, 0.45), rng.uniform(0.3, 1.5), rng.uniform(0.0, 0.6),
+                      rng.uniform(0.0, 30.0), int(rng.integers(10_001))))
+    return drawn
+
+
 directions = st.one_of(
     st.tuples(*[st.floats(-1, 1)] * 3).filter(lambda v: np.linalg.norm(v) > 0.2),
-    st.sampled_from([(1, 1, 0), (1, -1, 0), (0, 1, -1), (1, 1, 1), (-1, 1, 1), (1, 0.98, 0.05)]),  # diagonals
+    st.sampled_from(DIAGONALS),
 )
 strokes = st.tuples(directions, st.floats(0.02, 0.45), st.floats(0.3, 1.5), st.floats(0.0, 0.6),
                     st.floats(0.0, 30.0), st.integers(0, 10_000))
@@ -127,3 +159,25 @@ def test_a_diagonal_stroke_after_a_short_buffer_keeps_its_orientation(seed):
     assert jumps.max() <= JUMP
     offset = np.angle(np.exp(1j * (estimate[settled:] - latent[settled:])))
     assert np.abs(np.angle(np.exp(1j * (offset - np.median(offset))))).max() < 2.0
+
+
+@pytest.mark.slow
+def test_the_buffer_statistics_start_fails_fewer_strokes():
+    """Record 052's rule (a'): on 200 fresh strokes, the running amplitudes started from the
+    buffer's (``model.features.buffer_statistics``, record 051) fail the property on fewer
+    strokes than started from the priors, significantly (exact sign test on the strokes where
+    the two disagree)."""
+    without = OnlinePhaseEstimator.from_checkpoint(backend="torch")
+    without.estimator.config.features.buffer_statistics = False
+    fails = {"with": [], "without": []}
+    for parameters in stroke_census(200, 20261224):
+        positions, latent = stroke(*parameters)
+        fails["with"].append(largest_excess_jump(positions, latent) > JUMP)
+        fails["without"].append(largest_excess_jump(positions, latent, without) > JUMP)
+    on, off = np.asarray(fails["with"]), np.asarray(fails["without"])
+    only_on, only_off = int((on & ~off).sum()), int((off & ~on).sum())
+    test = binomtest(only_off, only_off + only_on, 0.5, alternative="greater") if only_off + only_on else None
+    print(f"\nstrokes failing the property, of 200: {int(on.sum())} with the buffer's start, {int(off.sum())} "
+          f"with the priors'; {only_on} only with, {only_off} only without; sign test p = "
+          f"{test.pvalue if test else float('nan'):.2g}")
+    assert on.sum() < off.sum() and test is not None and test.pvalue < 0.05

@@ -10,6 +10,7 @@ from phase_rl.data.windows import LabelledBatch
 from phase_rl.modules.lstm import TrainedEstimator
 from phase_rl.serving.step import calibrate
 from phase_rl.signal.circular import circular_error
+from phase_rl.signal.features import buffer_statistics
 from phase_rl.trainers.supervised import (
     CHORD_EPS,
     WindowSet,
@@ -38,8 +39,8 @@ def test_epoch_draw_is_uniform_windows_without_replacement():
 
 def test_mixed_calibration_adds_a_copy_calibrated_on_its_own_first_buffer(make_oscillation):
     batch = batch_of(make_oscillation)
-    (_, _, none), (calibrated, rotations, lengths) = calibrated_copies(batch, "mixed", [20, 50], seed=0)
-    assert none is None  # the whole-trajectory calibration first
+    whole, (calibrated, rotations, lengths, statistics) = calibrated_copies(batch, "mixed", [20, 50], seed=0)
+    assert whole.lengths is None and whole.statistics is None  # the whole-trajectory calibration first
     for i in range(3):
         samples = int(lengths[i])
         assert samples in (20, 50)
@@ -48,6 +49,7 @@ def test_mixed_calibration_adds_a_copy_calibrated_on_its_own_first_buffer(make_o
         expected, rotation = calibrate(batch.positions[i : i + 1], samples)
         torch.testing.assert_close(rotations[i], rotation[0])
         torch.testing.assert_close(calibrated[i, samples - 1 :], expected[0, samples - 1 :], equal_nan=True)
+        torch.testing.assert_close(statistics[i], buffer_statistics(expected[0, :samples]))  # the buffer's own
     again = calibrated_copies(batch, "mixed", [20, 50], seed=0)[1]
     assert torch.equal(again[2], lengths)  # seeded
 

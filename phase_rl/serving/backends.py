@@ -297,11 +297,11 @@ class CompiledStep(EagerStep):
     def view(self, state: torch.Tensor) -> StreamState:
         return self.layout.unpack(state)
 
-    def with_frame(self, state: torch.Tensor, frame: torch.Tensor) -> torch.Tensor:
-        return self.layout.pack(super().with_frame(self.view(state), frame))
+    def with_frame(self, state: torch.Tensor, frame: torch.Tensor, start=None, where=None) -> torch.Tensor:
+        return self.layout.pack(super().with_frame(self.view(state), frame, start, where))
 
-    def calibrated_by(self, state: torch.Tensor, rotation: torch.Tensor, samples) -> torch.Tensor:
-        return self.layout.pack(super().calibrated_by(self.view(state), rotation, samples))
+    def calibrated_by(self, state: torch.Tensor, rotation: torch.Tensor, samples, start=None) -> torch.Tensor:
+        return self.layout.pack(super().calibrated_by(self.view(state), rotation, samples, start))
 
     def reset_where(self, state: torch.Tensor, mask: torch.Tensor, calibration_samples=None) -> torch.Tensor:
         return self.update_where(state, mask, self.initial(state.shape[0], state.device, calibration_samples))

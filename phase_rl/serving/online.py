@@ -10,7 +10,7 @@ from phase_rl.errors import PhaseRLError
 from phase_rl.modules.lstm import TrainedEstimator
 from phase_rl.serving.backends import resolve_backend, step_function
 from phase_rl.serving.recording import estimate_recording
-from phase_rl.serving.step import DTYPE
+from phase_rl.serving.step import DTYPE, buffer_start
 from phase_rl.signal.calibration import Calibration
 
 
@@ -102,9 +102,12 @@ class OnlinePhaseEstimator:
             if len(self._buffer) < self.calibration_samples:
                 phase = torch.full((self.n,), float("nan"), dtype=DTYPE, device=self._device)
                 return phase.cpu().numpy() if as_numpy else phase
-            self._calibration = Calibration.fit(torch.stack(self._buffer, 1))
+            buffer = torch.stack(self._buffer, 1)
+            self._calibration = Calibration.fit(buffer)
             self._calibration_numpy = self._calibration.numpy()
-            self._state = self._step.calibrated_by(self._state, self._calibration.rotation, self.calibration_samples)
+            start = buffer_start(self._calibration.apply(buffer), self.calibration_samples, self.rate,
+                                 self.estimator.config.features)
+            self._state = self._step.calibrated_by(self._state, self._calibration.rotation, self.calibration_samples, start)
             self._buffer = []
         if as_numpy:
             calibrated = torch.from_numpy(self._calibration_numpy.apply(sample)).to(self._device)

@@ -29,6 +29,7 @@ from phase_rl.serving.step import (
     DTYPE,
     FEATURE_DTYPE,
     FREQUENCY_TIME_CONSTANT_S,
+    buffer_start,
     calibrate,
     lstm_cell_step,
 )
@@ -43,9 +44,10 @@ def estimate_recording(
     (metres, at the model's rate): phases and ``measured`` flags ``[N, T]``, computed per
     recording instead of per sample."""
     calibrated, frame = calibrate(positions.cpu(), calibration_samples)
+    start = buffer_start(calibrated, calibration_samples, estimator.rate, estimator.config.features)
     if calibration_samples:
         calibrated[:, : calibration_samples - 1] = float("nan")
-    features, valid = recording_features(estimator, calibrated.to(FEATURE_DTYPE), frame, calibration_samples)
+    features, valid = recording_features(estimator, calibrated.to(FEATURE_DTYPE), frame, calibration_samples, start)
     ready = valid & (_runs(valid) >= estimator.config.window)
     network_phase = _network_phases(estimator, features, valid, ready)
     phases = np.stack([_extrapolated(p, r, estimator.rate) for p, r in zip(network_phase.numpy(), ready.numpy())])
@@ -53,15 +55,17 @@ def estimate_recording(
 
 
 def recording_features(
-    estimator: TrainedEstimator, calibrated: torch.Tensor, frame: torch.Tensor, calibration_samples: int | None
+    estimator: TrainedEstimator, calibrated: torch.Tensor, frame: torch.Tensor, calibration_samples: int | None,
+    start: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Raw features ``[N, T, 6]`` (float32) and validity ``[N, T]`` of calibrated ``[N, T, 3]`` (float64),
-    as :func:`phase_rl.serving.step.trajectory_features` gives them."""
+    as :func:`phase_rl.serving.step.trajectory_features` gives them (``start [N, 2]`` as it takes it)."""
     config = estimator.config.features
     features, valid = [], []
-    for trajectory, rotation in zip(calibrated, frame):
+    starts = [None] * len(calibrated) if start is None else start
+    for trajectory, rotation, begin in zip(calibrated, frame, starts):
         state = FeatureState.initial((), config, FEATURE_DTYPE)
-        state.calibrated_by(rotation, calibration_samples)
+        state.calibrated_by(rotation, calibration_samples, begin)
         f, v = features_of_trajectory(trajectory.numpy(), state, estimator.rate, config)
         features.append(f)
         valid.append(v)

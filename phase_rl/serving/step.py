@@ -24,8 +24,10 @@ from phase_rl.signal.features import (
     FEATURE_DIM,
     FeatureConfig,
     FeatureState,
+    buffer_statistics,
     feature_step,
     features_offline,
+    running_start,
 )
 
 FREQUENCY_TIME_CONSTANT_S = 0.5  # smoothing of the phase increment used to extrapolate gaps
@@ -152,14 +154,18 @@ class EagerStep:
     def view(self, state) -> StreamState:
         return state
 
-    def with_frame(self, state, frame: torch.Tensor):
-        """The state with the calibration's rotation ``frame [N, 3, 3]`` (lab -> calibrated)."""
+    def with_frame(self, state, frame: torch.Tensor, start: torch.Tensor | None = None, where: torch.Tensor | None = None):
+        """The state with the calibration's rotation ``frame [N, 3, 3]`` (lab -> calibrated), and
+        where ``where [N]`` (a buffer just filled) the running statistics from ``start [N, 2]``
+        (:meth:`FeatureState.start_running`; None: as they are)."""
         state.features.frame = frame.to(state.features.frame)
+        if start is not None:
+            state.features.start_running(start, where)
         return state
 
-    def calibrated_by(self, state, rotation: torch.Tensor, samples):
+    def calibrated_by(self, state, rotation: torch.Tensor, samples, start: torch.Tensor | None = None):
         """The state starting from a calibration fitted on ``samples`` (:meth:`FeatureState.calibrated_by`)."""
-        state.features.calibrated_by(rotation, samples)
+        state.features.calibrated_by(rotation, samples, start)
         return state
 
     def reset_where(self, state, mask: torch.Tensor, calibration_samples=None):
@@ -175,15 +181,16 @@ class EagerStep:
 
 def trajectory_features(
     calibrated: torch.Tensor, rate: float, config: FeatureConfig, frame: torch.Tensor | None = None,
-    calibration_samples=None,
+    calibration_samples=None, start: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Raw features ``[N, T, 6]`` (float32) and validity ``[N, T]`` of calibrated trajectories, offline.
 
     The same dtypes and feature step as :func:`estimator_step`; with ``TrainedEstimator.normalise``
     on top this is exactly what the network sees online. ``frame`` is the calibration's rotation,
-    fitted on the first ``calibration_samples`` (int or ``[N]``; None: the whole trajectory).
+    fitted on the first ``calibration_samples`` (int or ``[N]``; None: the whole trajectory);
+    ``start [N, 2]`` the running statistics' start from that buffer (:func:`buffer_start`).
     """
-    features, valid = features_offline(calibrated.to(FEATURE_DTYPE), rate, config, frame, calibration_samples)
+    features, valid = features_offline(calibrated.to(FEATURE_DTYPE), rate, config, frame, calibration_samples, start)
     return features.to(DTYPE), valid
 
 
@@ -195,16 +202,29 @@ def calibrate(positions: torch.Tensor, samples: int | None) -> tuple[torch.Tenso
     return calibration.apply(positions), calibration.rotation
 
 
+def buffer_start(calibrated: torch.Tensor, samples, rate: float, config: FeatureConfig) -> torch.Tensor | None:
+    """The running statistics' start ``[N, 2]`` (:func:`phase_rl.signal.features.running_start`)
+    from the buffer of the first ``samples`` (an int or ``[N]``) of calibrated trajectories
+    ``[N, T, 3]``; None after a whole-trajectory calibration (``samples`` None), or without
+    ``buffer_statistics``."""
+    if samples is None or (isinstance(samples, int) and not samples):
+        return None
+    lengths = torch.as_tensor(samples).expand(calibrated.shape[0])
+    statistics = torch.stack([buffer_statistics(trajectory[: int(length)].to(FEATURE_DTYPE))
+                              for trajectory, length in zip(calibrated, lengths)])
+    return running_start(statistics, lengths, rate, config)
+
+
 def stream_phases(
     estimator: TrainedEstimator, calibrated: torch.Tensor, frame: torch.Tensor | None = None,
-    calibration_samples: int | None = None,
+    calibration_samples: int | None = None, start: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Phases and ``measured`` flags ``[N, T]`` of calibrated trajectories ``[N, T, 3]``, sample by
-    sample; ``frame`` and ``calibration_samples`` as :func:`trajectory_features` takes them."""
+    sample; ``frame``, ``calibration_samples`` and ``start`` as :func:`trajectory_features` takes them."""
     n, length, _ = calibrated.shape
     state = StreamState.initial(estimator, n, calibrated.device)
     if frame is not None:
-        state.features.calibrated_by(frame, calibration_samples)
+        state.features.calibrated_by(frame, calibration_samples, start)
     phases = torch.empty(n, length, dtype=DTYPE, device=calibrated.device)
     measured = torch.empty(n, length, dtype=torch.bool, device=calibrated.device)
     for t in range(length):
@@ -222,6 +242,7 @@ def estimate_offline(
     and the env's ``CalibrationBuffer`` withhold them); None calibrates on everything.
     """
     calibrated, frame = calibrate(positions, calibration_samples)
+    start = buffer_start(calibrated, calibration_samples, estimator.rate, estimator.config.features)
     if calibration_samples:
         calibrated[:, : calibration_samples - 1] = float("nan")
-    return stream_phases(estimator, calibrated, frame, calibration_samples)
+    return stream_phases(estimator, calibrated, frame, calibration_samples, start)

@@ -42,6 +42,10 @@ class FeatureConfig:
     # position around the centre of a harmonic oscillation fitted to the samples since the start
     # (docs/decisions/034-harmonic-fit.md)
     harmonic_centre: bool = True
+    # after a buffer of l samples, the running mean squares of the position and the velocity start
+    # from the buffer's own, not the priors' (weighted in from MIN_EVIDENCE to BUFFER_STATISTICS_S)
+    # (docs/decisions/051-buffer-statistics-protocol.md)
+    buffer_statistics: bool = True
 
     def __post_init__(self) -> None:
         if self.scale not in SCALES:

@@ -21,7 +21,10 @@ Two scalings (``FeatureConfig.scale``):
   errors of a short calibration buffer.
 
   The running statistics start from the calibration, worth as many samples as its buffer
-  had, and at least ``MIN_EVIDENCE`` (:meth:`FeatureState.calibrated_by`): each sample is averaged in with weight
+  had, and at least ``MIN_EVIDENCE`` (:meth:`FeatureState.calibrated_by`); the mean squares of
+  position and velocity start from the buffer's own with ``buffer_statistics``, from the
+  priors after buffers of up to ``MIN_EVIDENCE`` samples (:func:`running_start`), and from the
+  priors always after a whole-trajectory calibration. Each sample is averaged in with weight
   ``max(alpha, 1 / evidence)`` (the centre's second stage ``max(alpha, 2 / evidence)``),
   ``evidence`` counting the buffer's samples and those seen since. So after a buffer of
   l = 3 samples the centre is the plain mean of everything seen (right after one cycle)
@@ -131,11 +134,27 @@ class FeatureState:
             harmonic=torch.zeros(*batch_shape, 45, dtype=torch.float64, device=device),
         )
 
-    def calibrated_by(self, rotation: torch.Tensor, samples) -> None:
-        """Start from a calibration: its rotation ``[..., 3, 3]`` (lab -> calibrated) and the
-        number of samples it was fitted on (an int, ``[...]``, or None for a whole trajectory)."""
+    def calibrated_by(self, rotation: torch.Tensor, samples, start: torch.Tensor | None = None) -> None:
+        """Start from a calibration: its rotation ``[..., 3, 3]`` (lab -> calibrated), the
+        number of samples it was fitted on (an int, ``[...]``, or None for a whole trajectory)
+        and, from its buffer, the mean squares of position and velocity the running statistics
+        start from (``start [..., 2]``, :func:`running_start`; None: the priors)."""
         self.frame = rotation.to(self.frame).expand_as(self.frame).clone()
         self.evidence = _evidence(samples, self.evidence.shape, self.evidence.dtype, self.evidence.device)
+        if start is not None:
+            self.start_running(start)
+
+    def start_running(self, start: torch.Tensor, where: torch.Tensor | None = None) -> None:
+        """The running mean squares of position and velocity from ``start [..., 2]``
+        (:func:`running_start`) where ``where [...]`` is True (None: everywhere), before any
+        sample: the running covariance keeps the prior's shape (the buffer's axis on +x) at the
+        buffer's size."""
+        start = start.to(self.mean_square).expand(*self.mean_square.shape, 2)
+        if where is not None:
+            start = torch.where(where.unsqueeze(-1), start, torch.stack([self.mean_square, self.velocity_square], -1))
+        scale = start[..., 0] / self.mean_square
+        self.covariance = self.covariance * scale.unsqueeze(-1).unsqueeze(-1)
+        self.mean_square, self.velocity_square = start[..., 0].clone(), start[..., 1].clone()
 
     def reset_where(self, mask: torch.Tensor, config: FeatureConfig, calibration_samples=None) -> None:
         """Reset, in place, the entries where ``mask [...]`` is True."""
@@ -157,6 +176,44 @@ def _evidence(calibration_samples, shape, dtype, device) -> torch.Tensor:
         return torch.full(shape, UNCALIBRATED_EVIDENCE, dtype=dtype, device=device)
     samples = torch.as_tensor(calibration_samples, dtype=dtype, device=device)
     return samples.clamp(min=MIN_EVIDENCE).expand(shape).clone()
+
+
+BUFFER_STATISTICS_S = 1.0  # after a calibration buffer this long or longer, the running amplitudes start from its own
+SMALLEST_MEAN_SQUARE = 1e-12  # m^2 and m^2/s^2: a still, noiseless buffer's, so that nothing is divided by 0
+
+
+def buffer_statistics(calibrated: torch.Tensor) -> torch.Tensor:
+    """``[..., 4]`` of a calibrated buffer ``[..., l, 3]`` (centred by its own calibration; NaN = not
+    measured): the mean squared distance from the centre (m^2), the mean squared step between
+    consecutive measured samples (m^2 per sample^2), and the number of samples and of steps they
+    are over (:func:`running_start` takes them)."""
+    measured = torch.isfinite(calibrated).all(-1)
+    filled = torch.where(measured.unsqueeze(-1), calibrated, torch.zeros_like(calibrated))
+    pairs = measured[..., 1:] & measured[..., :-1]
+    squares = (filled**2).sum(-1).sum(-1)
+    steps = (((filled[..., 1:, :] - filled[..., :-1, :]) ** 2).sum(-1) * pairs).sum(-1)
+    counts = torch.stack([measured.sum(-1), pairs.sum(-1)], -1).to(calibrated.dtype)
+    return torch.cat([torch.stack([squares, steps], -1) / counts.clamp(min=1.0), counts], -1)
+
+
+def running_start(statistics: torch.Tensor, samples, rate: float, config: FeatureConfig) -> torch.Tensor | None:
+    """The mean squares of position (m^2) and velocity (m^2/s^2) ``[..., 2]`` the adaptive features'
+    running statistics start from after a calibration buffer of ``samples`` (an int or ``[...]``) with these
+    :func:`buffer_statistics` ``[..., 4]``: the buffer's own, blended with the priors' by a weight
+    rising from 0 after ``MIN_EVIDENCE`` samples to 1 after ``BUFFER_STATISTICS_S`` (a shorter
+    buffer sees too little of a cycle; a statistic of fewer than two samples or of no step is the
+    prior's). None (the priors) unless ``config.buffer_statistics`` with ``adaptive`` features."""
+    if not config.buffer_statistics or config.scale != "adaptive":
+        return None
+    statistics = statistics.to(torch.float64)
+    device = statistics.device
+    own = statistics[..., :2] * torch.tensor([1.0, rate * rate], dtype=torch.float64, device=device)
+    a2 = config.prior_amplitude_m**2 / 2
+    prior = torch.tensor([a2, a2 * (2 * math.pi * config.prior_frequency_hz) ** 2], dtype=torch.float64, device=device)
+    enough = statistics[..., 2:] >= torch.tensor([2.0, 1.0], dtype=torch.float64, device=device)
+    length = torch.as_tensor(samples, dtype=torch.float64, device=device).unsqueeze(-1)
+    weight = 1.0 - _short_buffer_weight(length, BUFFER_STATISTICS_S * rate)
+    return (prior + weight * enough * (own - prior)).clamp(min=SMALLEST_MEAN_SQUARE)
 
 
 def running_centre(state: FeatureState, rate: float, config: FeatureConfig, with_half_cycle: bool = True) -> torch.Tensor:
@@ -534,16 +591,17 @@ def _position_amplitude(new_state: FeatureState, mean_square: torch.Tensor, feat
 
 def features_offline(
     positions: torch.Tensor, rate: float, config: FeatureConfig, frame: torch.Tensor | None = None,
-    calibration_samples=None,
+    calibration_samples=None, start: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Features ``[..., T, 6]`` and validity ``[..., T]`` of calibrated ``positions [..., T, 3]``.
 
     ``frame [..., 3, 3]`` is the rotation of their calibration (identity if None), fitted on
-    ``calibration_samples`` (int or ``[...]``; None: the whole trajectory).
+    ``calibration_samples`` (int or ``[...]``; None: the whole trajectory); ``start [..., 2]``
+    the running statistics' start from its buffer (:func:`running_start`; None: the priors).
     """
     state = FeatureState.initial(positions.shape[:-2], config, positions.dtype, positions.device)
     if frame is not None:
-        state.calibrated_by(frame, calibration_samples)
+        state.calibrated_by(frame, calibration_samples, start)
     features, valid = [], []
     for t in range(positions.shape[-2]):
         f, v, state = feature_step(state, positions[..., t, :], rate, config)

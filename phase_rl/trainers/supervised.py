@@ -14,6 +14,7 @@ import shutil
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import torch
 from omegaconf import DictConfig
@@ -35,7 +36,7 @@ from phase_rl.modules.lstm import (
 )
 from phase_rl.run import Run
 from phase_rl.serving.step import calibrate, trajectory_features
-from phase_rl.signal.features import Normaliser
+from phase_rl.signal.features import FeatureConfig, Normaliser, buffer_statistics, running_start
 from phase_rl.trainers.checkpointing import (
     capture_rng,
     check_config,
@@ -52,28 +53,39 @@ from phase_rl.trainers.checkpointing import (
 log = logging.getLogger("phase_rl")
 
 
-def buffer_copy(batch: LabelledBatch, lengths: list[int]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def buffer_copy(batch: LabelledBatch, lengths: list[int]) -> CalibratedCopy:
     """A copy of every trajectory as an online user's stream sees it: calibrated on its first
-    ``lengths[i]`` samples, nothing seen before the buffer is full. Returns (calibrated
-    positions, rotations, buffer lengths)."""
+    ``lengths[i]`` samples, nothing seen before the buffer is full."""
     calibrated = torch.full_like(batch.positions, float("nan"))
-    rotations = []
+    rotations, statistics = [], []
     for i, samples in enumerate(lengths):
         piece, rotation = calibrate(batch.positions[i : i + 1], samples)
+        statistics.append(buffer_statistics(piece[0, :samples]))
         piece[:, : samples - 1] = float("nan")
         calibrated[i : i + 1] = piece
         rotations.append(rotation)
-    return calibrated, torch.cat(rotations), torch.tensor(lengths)
+    return CalibratedCopy(calibrated, torch.cat(rotations), torch.tensor(lengths), torch.stack(statistics))
 
 
-def calibrated_copies(
-    batch: LabelledBatch, mode: str, buffer_samples: list[int], seed: int
-) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]]:
-    """(calibrated positions, rotations, buffer lengths) for training: whole-trajectory
-    calibration (lengths None), plus, in ``mixed`` mode, a copy calibrated from a buffer of the
-    first l samples (l drawn per trajectory; the samples before the buffer is full are
-    withheld, as online)."""
-    copies = [(*calibrate(batch.positions, None), None)]
+class CalibratedCopy(NamedTuple):
+    """A calibrated copy of a training set's trajectories."""
+
+    positions: torch.Tensor  # [N, T, 3] calibrated (NaN: withheld)
+    rotations: torch.Tensor  # [N, 3, 3]
+    lengths: torch.Tensor | None  # [N] the buffers' l; None: whole-trajectory calibration
+    statistics: torch.Tensor | None  # [N, 4] the buffers' (phase_rl.signal.features.buffer_statistics)
+
+    def features(self, rate: float, config: FeatureConfig) -> tuple[torch.Tensor, torch.Tensor]:
+        """Raw features ``[N, T, 6]`` and validity ``[N, T]``, as the online step computes them."""
+        start = None if self.statistics is None else running_start(self.statistics, self.lengths, rate, config)
+        return trajectory_features(self.positions, rate, config, self.rotations, self.lengths, start)
+
+
+def calibrated_copies(batch: LabelledBatch, mode: str, buffer_samples: list[int], seed: int) -> list[CalibratedCopy]:
+    """The calibrated copies for training: whole-trajectory calibration, plus, in ``mixed`` mode,
+    a copy calibrated from a buffer of the first l samples (l drawn per trajectory; the samples
+    before the buffer is full are withheld, as online)."""
+    copies = [CalibratedCopy(*calibrate(batch.positions, None), None, None)]
     if mode == "mixed":
         rng = random.Random(seed)
         lengths = [rng.choice(buffer_samples) for _ in range(batch.positions.shape[0])]
@@ -184,7 +196,7 @@ def build_window_sets(cfg: DictConfig) -> tuple[dict[str, WindowSet], Normaliser
     for name in ("train", "val"):
         batch = LabelledBatch.from_trajectories(splits[name])
         copies = calibrated_copies(batch, train_cfg.calibration, list(train_cfg.buffer_samples), cfg.seed)
-        pairs = [trajectory_features(c, batch.rate, model_cfg.features, frame, lengths) for c, frame, lengths in copies]
+        pairs = [copy.features(batch.rate, model_cfg.features) for copy in copies]
         features = torch.cat([f for f, _ in pairs])
         valid = torch.cat([v for _, v in pairs])
         raw[name] = (features, valid, batch.labels.repeat(len(copies), 1), batch.rate)

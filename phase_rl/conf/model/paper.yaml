@@ -10,3 +10,4 @@ features:
   handover_s: null
   half_cycle_centre: false
   harmonic_centre: false
+  buffer_statistics: false
