@@ -72,18 +72,19 @@ def test_the_agent_holds_its_frequency_until_every_oscillator_is_estimated():
 
 @pytest.mark.parametrize("backend", ["torch", pytest.param("compile", marks=pytest.mark.slow),
                                      pytest.param("onnxruntime", marks=pytest.mark.slow)])
-def test_phase_estimator_in_the_env_equals_the_offline_evaluation(backend):
+@pytest.mark.parametrize("samples", [3, 60])  # the priors' start; a start from the buffer's statistics
+def test_phase_estimator_in_the_env_equals_the_offline_evaluation(backend, samples):
     if backend == "onnxruntime":
         pytest.importorskip("onnxruntime")
     estimator = untrained()
-    env = chain_env(2, estimator, samples=3, backend=backend)
+    env = chain_env(2, estimator, samples=samples, backend=backend)
     td = env.rollout(150)
     positions = sequence(td, "position")  # [B, T, M, 3]
     b, t, m, _ = positions.shape
-    offline, _ = estimate_offline(estimator, positions.permute(0, 2, 1, 3).reshape(b * m, t, 3).double(), 3)
+    offline, _ = estimate_offline(estimator, positions.permute(0, 2, 1, 3).reshape(b * m, t, 3).double(), samples)
     offline = offline.reshape(b, m, t).permute(0, 2, 1)
     online, valid = sequence(td, "phase_est"), sequence(td, "phase_est_valid")
-    assert valid[:, 20:].all() and not valid[:, :12].any()
+    assert valid[:, samples + 17:].all() and not valid[:, : samples + 9].any()
     torch.testing.assert_close(online[valid], offline[valid], atol=1e-5, rtol=0)
     assert (online[~valid] == 0).all()
 
@@ -105,6 +106,30 @@ def test_partial_reset_resets_only_the_masked_env(backend):
     after = estimator.step.view(estimator.state)
     assert (run_before[:m] > 0).all() and (after.run[:m] == 0).all() and torch.equal(after.run[m:], run_before[m:])
     assert (after.hidden[:, :m] == 0).all() and torch.equal(after.hidden[:, m:], hidden_before[:, m:])
+
+
+def test_a_refilled_buffer_starts_only_its_own_running_statistics():
+    """The running statistics start from a buffer's statistics once, when it fills: after a
+    partial reset, the refilled env's oscillators, never those of the env that ran on."""
+    env = chain_env(2, untrained(), samples=40)
+    estimator = env.transform[2]
+    starts = []
+    with_frame = estimator.step.with_frame
+
+    def recorded(state, frame, start=None, where=None):
+        starts.append(where.view(2, -1).clone())
+        return with_frame(state, frame, start, where)
+
+    estimator.step.with_frame = recorded
+    td = env.reset()
+    for step in range(100):
+        if step == 50:
+            td = env.reset(td.set("_reset", torch.tensor([[True], [False]])))
+        td = env.step_and_maybe_reset(td.set("action", torch.zeros(2, dtype=torch.long)))[1]
+    started = [where for where in starts if where.any()]
+    assert len(started) == 2
+    assert started[0].all()  # both envs' buffers filled together
+    assert started[1][0].all() and not started[1][1].any()  # then env 0's alone
 
 
 def test_motion_synthesis_follows_the_reference_shape():

@@ -2,7 +2,7 @@
 
     phase [B, M] -> MotionSynthesis -> position [B, M, 3]
                  -> CalibrationBuffer -> position_cal, calibrated, calibration_rotation,
-                                         calibration_samples
+                                         calibration_samples, calibration_statistics
                  -> PhaseEstimator -> phase_est, phase_est_valid [B, M]
 
 Each one wraps the project's single implementation of its computation
@@ -35,6 +35,7 @@ from torchrl.envs.transforms.utils import _get_reset
 from phase_rl.modules.lstm import TrainedEstimator
 from phase_rl.serving.backends import step_function
 from phase_rl.signal.calibration import Calibration
+from phase_rl.signal.features import buffer_statistics, running_start
 from phase_rl.signal.motion import motion_from_phase
 from phase_rl.transforms.seeding import generator_on, restored_generator, saved_generator
 
@@ -142,24 +143,27 @@ class CalibrationBuffer(_PerSampleTransform):
     them (``Calibration.fit``, as offline) and applies it to every later sample.
 
     Writes ``position_cal [B, M, 3]`` (NaN while the buffer fills), ``calibrated [B, M]``
-    (the buffer is full), ``calibration_rotation [B, M, 3, 3]`` and ``calibration_samples
+    (the buffer is full), ``calibration_rotation [B, M, 3, 3]``, ``calibration_samples
     [B, M]`` (what the calibration is worth: ``samples``, the one place the length lives;
-    PhaseEstimator reads it).
+    PhaseEstimator reads it) and ``calibration_statistics [B, M, 4]`` (float64, the calibrated
+    buffer's :func:`phase_rl.signal.features.buffer_statistics`, which the estimator's running
+    amplitudes start from).
     """
 
-    state_names = ("buffer", "count", "calibration", "ready", "rotation", "all_full", "samples_out")
+    state_names = ("buffer", "count", "calibration", "ready", "rotation", "all_full", "samples_out", "statistics")
 
     def __init__(self, samples: int = 3, in_key: str = "position", out_key: str = "position_cal",
                  flag_key: str = "calibrated", rotation_key: str = "calibration_rotation",
-                 samples_key: str = "calibration_samples"):
+                 samples_key: str = "calibration_samples", statistics_key: str = "calibration_statistics"):
         if samples < 2:
             raise ValueError(f"CalibrationBuffer: samples must be >= 2, got {samples}")
-        super().__init__(in_keys=[in_key], out_keys=[out_key, flag_key, rotation_key, samples_key])
+        super().__init__(in_keys=[in_key], out_keys=[out_key, flag_key, rotation_key, samples_key, statistics_key])
         self.samples = int(samples)
         self.buffer = self.count = self.calibration = None
         self.ready = self.rotation = None  # [B, M] buffer full; [B, M, 3, 3] float32 rotations
         self.all_full = False
         self.samples_out = None  # [B, M] int64, all ``samples`` (one tensor, written every step)
+        self.statistics = None  # [B, M, 4] float64, the buffers' statistics (0 until full)
 
     def reset_state(self, mask: torch.Tensor, tensordict: TensorDictBase) -> None:
         position = tensordict.get(self.in_keys[0])
@@ -171,8 +175,10 @@ class CalibrationBuffer(_PerSampleTransform):
             self.calibration = Calibration(torch.zeros(*shape[:-1], 3, dtype=torch.float64, device=dev), eye.clone(),
                                            torch.zeros(shape[:-1], dtype=torch.float64, device=dev))
             self.samples_out = torch.full_like(self.count, self.samples)
+            self.statistics = torch.zeros(*shape[:-1], 4, dtype=torch.float64, device=dev)
         mask = mask.to(dev)
         self.count[mask] = 0
+        self.statistics[mask] = 0.0
         self.buffer[mask] = float("nan")
         self.all_full = False
         self.ready = self.count >= self.samples
@@ -191,6 +197,7 @@ class CalibrationBuffer(_PerSampleTransform):
         tensordict.set(self.out_keys[1], self.ready)
         tensordict.set(self.out_keys[2], self.rotation)
         tensordict.set(self.out_keys[3], self.samples_out)
+        tensordict.set(self.out_keys[4], self.statistics)
         return tensordict
 
     def _fill(self, position: torch.Tensor, rows: torch.Tensor | None) -> None:
@@ -208,6 +215,7 @@ class CalibrationBuffer(_PerSampleTransform):
             self.calibration.rotation[just_full] = fitted.rotation
             self.calibration.variance_share[just_full] = fitted.variance_share
             self.rotation = self.calibration.rotation.float()
+            self.statistics[just_full] = buffer_statistics(fitted.apply(self.buffer[just_full]))
         self.ready = self.count >= self.samples
         self.all_full = bool(self.ready.all())
 
@@ -217,6 +225,7 @@ class CalibrationBuffer(_PerSampleTransform):
         self._add_spec(observation_spec, self.out_keys[1], shape[:-1], torch.bool)
         self._add_spec(observation_spec, self.out_keys[2], (*shape, 3))
         self._add_spec(observation_spec, self.out_keys[3], shape[:-1], torch.int64)
+        self._add_spec(observation_spec, self.out_keys[4], (*shape[:-1], 4), torch.float64)
         return observation_spec
 
 
@@ -224,7 +233,7 @@ class PhaseEstimator(_PhaseOutput):
     """Runs the trained estimator on every sample of every oscillator (no gradients).
 
     Reads what a CalibrationBuffer writes (``position_cal``, ``calibrated``,
-    ``calibration_rotation``, ``calibration_samples``) and writes ``phase_est [B, M]`` and
+    ``calibration_rotation``, ``calibration_samples``, ``calibration_statistics``) and writes ``phase_est [B, M]`` and
     ``phase_est_valid [B, M]``. Before an oscillator's first estimate (calibration buffer +
     one window: ``l + w`` samples) ``phase_est`` is 0 and ``phase_est_valid`` is False;
     through a gap it is extrapolated (``phase_rl.serving.step``). ``backend``: ``torch``,
@@ -235,8 +244,10 @@ class PhaseEstimator(_PhaseOutput):
 
     def __init__(self, estimator: TrainedEstimator, in_key: str = "position_cal", out_key: str = "phase_est",
                  flag_key: str = "calibrated", rotation_key: str = "calibration_rotation",
-                 samples_key: str = "calibration_samples", backend: str = "torch"):
-        super().__init__(in_keys=[in_key, flag_key, rotation_key, samples_key], out_keys=[out_key, f"{out_key}_valid"])
+                 samples_key: str = "calibration_samples", statistics_key: str = "calibration_statistics",
+                 backend: str = "torch"):
+        super().__init__(in_keys=[in_key, flag_key, rotation_key, samples_key, statistics_key],
+                         out_keys=[out_key, f"{out_key}_valid"])
         self.estimator = estimator.eval()
         self.step = step_function(self.estimator, str(backend))  # estimator_step: eager, compiled or onnxruntime
         self.state = None  # the backend's state of the B x M oscillators
@@ -252,9 +263,11 @@ class PhaseEstimator(_PhaseOutput):
         if self.state is None or self._state_of != (shape.numel(), str(dev)):
             self.state = self.step.initial(shape.numel(), dev, samples)
             self._state_of = (shape.numel(), str(dev))
+            self.framed = None
         rows = mask.to(dev).unsqueeze(-1).expand(shape).reshape(-1)
         self.state = self.step.reset_where(self.state, rows, samples)
-        self.framed = None  # the next sample takes the rotations in force
+        if self.framed is not None:  # the next sample takes the rotations in force; the reset buffers are empty
+            self.framed = self.framed & ~rows.view_as(self.framed)
 
     def advance(self, tensordict: TensorDictBase, rows: torch.Tensor | None) -> TensorDictBase:
         calibrated = tensordict.get(self.in_keys[0])
@@ -262,7 +275,11 @@ class PhaseEstimator(_PhaseOutput):
             self.reset_state(reset_rows(None, tensordict.batch_size, tensordict.device), tensordict)
         flags = tensordict.get(self.in_keys[1])
         if self.framed is None or not torch.equal(flags, self.framed):  # a buffer filled, or a reset
-            self.state = self.step.with_frame(self.state, tensordict.get(self.in_keys[2]).reshape(-1, 3, 3))
+            filled = flags if self.framed is None else flags & ~self.framed
+            start = running_start(tensordict.get(self.in_keys[4]).reshape(-1, 4), tensordict.get(self.in_keys[3]).reshape(-1),
+                                  self.estimator.rate, self.estimator.config.features)
+            self.state = self.step.with_frame(self.state, tensordict.get(self.in_keys[2]).reshape(-1, 3, 3), start,
+                                              filled.reshape(-1))
             self.framed = flags.clone()
         phase, _, state = self.step(self.state, calibrated.reshape(-1, 3))
         if rows is None:
