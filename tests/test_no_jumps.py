@@ -14,9 +14,9 @@ import math
 import numpy as np
 import pytest
 import torch
-from scipy.stats import binomtest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from scipy.stats import binomtest
 
 from phase_rl.serving.online import OnlinePhaseEstimator
 from phase_rl.signal.circular import excess_jumps

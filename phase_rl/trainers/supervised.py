@@ -36,7 +36,12 @@ from phase_rl.modules.lstm import (
 )
 from phase_rl.run import Run
 from phase_rl.serving.step import calibrate, trajectory_features
-from phase_rl.signal.features import FeatureConfig, Normaliser, buffer_statistics, running_start
+from phase_rl.signal.features import (
+    FeatureConfig,
+    Normaliser,
+    buffer_statistics,
+    running_start,
+)
 from phase_rl.trainers.checkpointing import (
     capture_rng,
     check_config,

@@ -37,7 +37,11 @@ from phase_rl.serving.backends import step_function
 from phase_rl.signal.calibration import Calibration
 from phase_rl.signal.features import buffer_statistics, running_start
 from phase_rl.signal.motion import motion_from_phase
-from phase_rl.transforms.seeding import generator_on, restored_generator, saved_generator
+from phase_rl.transforms.seeding import (
+    generator_on,
+    restored_generator,
+    saved_generator,
+)
 
 
 def reset_rows(tensordict: TensorDictBase | None, batch_shape: torch.Size, device) -> torch.Tensor:
