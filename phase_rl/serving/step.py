@@ -202,17 +202,13 @@ def calibrate(positions: torch.Tensor, samples: int | None) -> tuple[torch.Tenso
     return calibration.apply(positions), calibration.rotation
 
 
-def buffer_start(calibrated: torch.Tensor, samples, rate: float, config: FeatureConfig) -> torch.Tensor | None:
+def buffer_start(calibrated: torch.Tensor, samples: int | None, rate: float, config: FeatureConfig) -> torch.Tensor | None:
     """The running statistics' start ``[N, 2]`` (:func:`phase_rl.signal.features.running_start`)
-    from the buffer of the first ``samples`` (an int or ``[N]``) of calibrated trajectories
-    ``[N, T, 3]``; None after a whole-trajectory calibration (``samples`` None), or without
-    ``buffer_statistics``."""
-    if samples is None or (isinstance(samples, int) and not samples):
+    from the buffer of the first ``samples`` of calibrated trajectories ``[N, T, 3]``; None
+    after a whole-trajectory calibration (``samples`` None), or without ``buffer_statistics``."""
+    if samples is None:
         return None
-    lengths = torch.as_tensor(samples).expand(calibrated.shape[0])
-    statistics = torch.stack([buffer_statistics(trajectory[: int(length)].to(FEATURE_DTYPE))
-                              for trajectory, length in zip(calibrated, lengths)])
-    return running_start(statistics, lengths, rate, config)
+    return running_start(buffer_statistics(calibrated[:, :samples].to(FEATURE_DTYPE)), samples, rate, config)
 
 
 def stream_phases(
