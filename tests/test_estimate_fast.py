@@ -3,6 +3,8 @@ gives the phases of the streaming step, sample by sample: 1e-5 rad, NaN at the s
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -15,6 +17,13 @@ from phase_rl.serving.step import estimate_offline
 
 SHIPPED = TrainedEstimator.load()
 TOLERANCE = 1e-5  # rad
+
+
+def with_handover(handover_s: float) -> TrainedEstimator:
+    """The shipped estimator served with another ``model.features.handover_s``."""
+    estimator = TrainedEstimator.load()
+    estimator.config.features.handover_s = handover_s
+    return estimator
 
 
 def markers(seconds: float, rate: float = 100.0) -> np.ndarray:
@@ -51,8 +60,10 @@ def assert_same_phases(fast: np.ndarray, reference: np.ndarray) -> None:
     assert np.nanmax(difference) <= TOLERANCE, f"{np.nanmax(difference):.2e} rad"
 
 
-@pytest.mark.parametrize("estimator, samples", [(SHIPPED, 200), (untrained(streaming=False), 20)],
-                         ids=["shipped-buffer-200", "window-network-buffer-20"])
+@pytest.mark.parametrize("estimator, samples", [(SHIPPED, 200), (with_handover(20.0), 200), (with_handover(math.inf), 200),
+                                                (untrained(streaming=False), 20)],
+                         ids=["shipped-buffer-200", "handover-20-buffer-200", "kept-cycle-centre-buffer-200",
+                              "window-network-buffer-20"])
 def test_estimate_equals_the_streaming_step(estimator, samples):
     """Several markers at once, through gaps, after a long buffer and after a short one (whose
     first-cycle options the fast path runs through the step itself)."""
@@ -91,10 +102,12 @@ def test_whole_recording_calibration_equals_the_offline_step():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("samples", [200, 3])
-def test_a_long_recording_equals_the_streaming_step(samples):
-    """45 s: the hand-over ends (20 s of evidence), the running statistics go on alone."""
+@pytest.mark.parametrize("handover_s", [20.0, math.inf], ids=["handover-20", "kept-cycle-centre"])
+def test_a_long_recording_equals_the_streaming_step(samples, handover_s):
+    """45 s: the hand-over ends (20 s of evidence) and the running statistics go on alone, or the
+    whole-cycle centre is kept for good (``handover_s: .inf``)."""
     positions = markers(seconds=45.0)
-    online = OnlinePhaseEstimator(SHIPPED, calibration_samples=samples, backend="torch")
+    online = OnlinePhaseEstimator(with_handover(handover_s), calibration_samples=samples, backend="torch")
     reference, reference_measured = stepped(online, positions)
     assert_same_phases(online.estimate(positions), reference)
     np.testing.assert_array_equal(online.measured, reference_measured)

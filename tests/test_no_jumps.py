@@ -163,22 +163,43 @@ def test_a_diagonal_stroke_after_a_short_buffer_keeps_its_orientation(seed):
     assert np.abs(np.angle(np.exp(1j * (offset - np.median(offset))))).max() < 2.0
 
 
+def served_with(**features) -> OnlinePhaseEstimator:
+    """The shipped estimator, streamed, with these ``model.features`` options."""
+    online = OnlinePhaseEstimator.from_checkpoint(backend="torch")
+    for name, value in features.items():
+        setattr(online.estimator.config.features, name, value)
+    return online
+
+
+def census_sign_test(change: OnlinePhaseEstimator, baseline: OnlinePhaseEstimator, seed: int,
+                     alternative: str) -> float:
+    """Exact one-sided sign test on the strokes of ``stroke_census(200, seed)`` where ``change``
+    and ``baseline`` disagree on the property (``alternative``: "greater", the change fails more;
+    "less", fewer); prints the counts and returns p."""
+    fails = {"change": [], "baseline": []}
+    for parameters in stroke_census(200, seed):
+        positions, latent = stroke(*parameters)
+        fails["change"].append(largest_excess_jump(positions, latent, change) > JUMP)
+        fails["baseline"].append(largest_excess_jump(positions, latent, baseline) > JUMP)
+    on, off = np.asarray(fails["change"]), np.asarray(fails["baseline"])
+    only_on, only_off = int((on & ~off).sum()), int((off & ~on).sum())
+    p = binomtest(only_on, only_on + only_off, 0.5, alternative=alternative).pvalue if only_on + only_off else 1.0
+    print(f"\nstrokes failing the property, of 200: {int(on.sum())} with the change, {int(off.sum())} without; "
+          f"{only_on} only with, {only_off} only without; sign test ({alternative}): p = {p:.2g}")
+    return p
+
+
 @pytest.mark.slow
 def test_the_buffer_statistics_start_fails_no_more_strokes():
     """Record 054's guard (iii): on 200 fresh strokes, the running amplitudes started from the
     buffer's (``model.features.buffer_statistics``, record 051) do not fail the property on
-    significantly more strokes than started from the priors (exact one-sided sign test on the
-    strokes where the two disagree)."""
-    without = OnlinePhaseEstimator.from_checkpoint(backend="torch")
-    without.estimator.config.features.buffer_statistics = False
-    fails = {"with": [], "without": []}
-    for parameters in stroke_census(200, 20270103):
-        positions, latent = stroke(*parameters)
-        fails["with"].append(largest_excess_jump(positions, latent) > JUMP)
-        fails["without"].append(largest_excess_jump(positions, latent, without) > JUMP)
-    on, off = np.asarray(fails["with"]), np.asarray(fails["without"])
-    only_on, only_off = int((on & ~off).sum()), int((off & ~on).sum())
-    p_more = binomtest(only_on, only_on + only_off, 0.5, alternative="greater").pvalue if only_on + only_off else 1.0
-    print(f"\nstrokes failing the property, of 200: {int(on.sum())} with the buffer's start, {int(off.sum())} "
-          f"with the priors'; {only_on} only with, {only_off} only without; sign test for more with: p = {p_more:.2g}")
-    assert p_more >= 0.05
+    significantly more strokes than started from the priors."""
+    assert census_sign_test(served_with(), served_with(buffer_statistics=False), 20270103, "greater") >= 0.05
+
+
+@pytest.mark.slow
+def test_the_kept_cycle_centre_fails_fewer_strokes():
+    """Record 056's criterion (i): on 200 fresh strokes, the whole-cycle centre kept after the
+    buffer (``model.features.handover_s: .inf``) fails the property on significantly fewer
+    strokes than the centre handed over to the running mean in 20 s."""
+    assert census_sign_test(served_with(handover_s=math.inf), served_with(handover_s=20.0), 20270203, "less") < 0.05

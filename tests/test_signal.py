@@ -484,6 +484,31 @@ class TestFeatures:
         assert state.cycle[3] == 1
         assert float((running_centre(state, RATE, config) - true_centre).norm()) < 0.002
 
+    def test_a_kept_whole_cycle_centre_follows_a_drifting_centre(self):
+        """``handover_s: .inf`` (record 056): after a buffer the centre stays the whole-cycle mean,
+        which lags a drift by about a cycle, where the running mean (3 s, twice) it hands over to
+        lags by seconds; a whole-trajectory calibration keeps the running mean either way."""
+        n = 3000
+        t = torch.arange(n, dtype=torch.float64) / RATE
+        drift = 0.05 * torch.sin(2 * math.pi * 0.05 * t)  # 50 mm along the axis, a 20 s period
+        stroke = calibrated_sine(n)
+        stroke[:, 0] += drift
+        start = stroke[:200].mean(0)
+        offset, truth = stroke - start, drift - start[0]
+
+        def centre_error(config):
+            state, errors = FeatureState.initial((), config, torch.float64, calibration_samples=200), []
+            for k in range(n):
+                _, _, state = feature_step(state, offset[k], RATE, config)
+                errors.append(float(running_centre(state, RATE, config)[0] - truth[k]))
+            return np.abs(errors[1000:]).mean()  # 10-30 s: the hand-over is mostly done
+
+        kept, handed_over = plain_features(handover_s=math.inf), plain_features(handover_s=20.0)
+        assert centre_error(kept) < 0.6 * centre_error(handed_over)  # 15 against 34 mm
+        frame = torch.eye(3, dtype=torch.float64)
+        torch.testing.assert_close(features_offline(offset, RATE, kept, frame, None)[0],
+                                   features_offline(offset, RATE, handed_over, frame, None)[0], equal_nan=True)
+
     def test_whole_cycle_mean_bridges_a_short_gap_and_forgets_a_long_one(self):
         config = plain_features(handover_s=20.0)
         clean = calibrated_sine(800) - calibrated_sine(800)[:3].mean(0)

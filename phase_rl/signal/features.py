@@ -228,7 +228,9 @@ def running_centre(state: FeatureState, rate: float, config: FeatureConfig, with
     """
     if config.handover_s is None:
         return state.centre2
-    weight = (1.0 - state.evidence.unsqueeze(-1) / (config.handover_s * rate)).clamp(min=0.0) * state.cycle[..., 3:]
+    evidence = state.evidence.unsqueeze(-1)
+    weight = (1.0 - evidence / (config.handover_s * rate)).clamp(min=0.0) * (evidence < UNCALIBRATED_EVIDENCE)
+    weight = weight * state.cycle[..., 3:]
     base = state.centre2
     if config.half_cycle_centre and with_half_cycle:
         weight_half, mean, _ = half_cycle(state, rate)
@@ -377,7 +379,7 @@ def _in_handover(state: FeatureState, rate: float, config: FeatureConfig) -> boo
         return False
     if torch.jit.is_tracing() or torch.compiler.is_compiling() or torch.onnx.is_in_onnx_export():
         return True
-    return bool((state.evidence < config.handover_s * rate).any())
+    return bool((state.evidence < min(config.handover_s * rate, UNCALIBRATED_EVIDENCE)).any())
 
 
 def _fitting(state: FeatureState, rate: float, config: FeatureConfig) -> bool:

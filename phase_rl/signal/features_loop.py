@@ -31,6 +31,7 @@ from phase_rl.signal.features import (
     FEATURE_DIM,
     HALF_CYCLE_BUFFER_S,
     HARMONIC_BUFFER_S,
+    UNCALIBRATED_EVIDENCE,
     FeatureState,
     feature_step,
 )
@@ -133,7 +134,7 @@ class _Loop:
         centre = [c + seen_w * (s - c) for c, s in zip(self.centre, safe)]
         w2 = alpha2 if seen else 0.0
         centre2 = [c2 + w2 * (c - c2) for c, c2 in zip(centre, self.centre2)]
-        if self.handover is not None and self.evidence < self.handover:
+        if self.handover is not None and self.evidence < min(self.handover, UNCALIBRATED_EVIDENCE):
             self._whole_cycle(safe, seen)
         self.centre, self.centre2, self.evidence = centre, centre2, evidence
         running = self._running_centre()
@@ -155,7 +156,7 @@ class _Loop:
         """:func:`running_centre` (its half-cycle term is 0 here)."""
         if self.handover is None:
             return self.centre2
-        weight = max(1.0 - self.evidence / self.handover, 0.0) * self.cycle[3]
+        weight = max(1.0 - self.evidence / self.handover, 0.0) * (self.evidence < UNCALIBRATED_EVIDENCE) * self.cycle[3]
         return [b + weight * (c - b) for b, c in zip(self.centre2, self.cycle[:3])]
 
     def _whole_cycle(self, position: list, seen: bool) -> None:
