@@ -8,6 +8,7 @@ from helpers import untrained
 from phase_rl.data.windows import gather_windows, window_indices
 from phase_rl.errors import CheckpointError, PhaseRLError
 from phase_rl.modules.lstm import TrainedEstimator, sincos_to_phase
+from phase_rl.serving import backends
 from phase_rl.serving.online import OnlinePhaseEstimator
 from phase_rl.serving.step import (
     calibrate,
@@ -137,3 +138,24 @@ def test_window_network_as_a_tensordict_module():
     td = module(TensorDict({"features_window": windows}, batch_size=[4]))
     with torch.no_grad():
         torch.testing.assert_close(td["phase_sincos"], estimator.network.window_output(windows))
+
+
+def test_the_compiled_cache_key_follows_the_step_source(tmp_path, monkeypatch):
+    """A package compiled from other code of the step (an upgrade, a local edit of the feature
+    step) is not reused: the key covers the step's source files, not only the checkpoint."""
+    monkeypatch.setenv("PHASE_RL_CACHE", str(tmp_path))
+    estimator, cpu = TrainedEstimator.load(), torch.device("cpu")
+    assert backends.compiled_cache_path(estimator, cpu) == backends.compiled_cache_path(TrainedEstimator.load(), cpu)
+    package = tmp_path / "phase_rl_step_copy"
+    package.mkdir()
+    (package / "__init__.py").write_text("")
+    (package / "features.py").write_text("SCALE = 1.0\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setattr(backends, "STEP_PACKAGES", ("phase_rl_step_copy",))
+    paths = []
+    for source in ("SCALE = 1.0\n", "SCALE = 2.0\n"):
+        (package / "features.py").write_text(source)
+        backends.step_source_digest.cache_clear()
+        paths.append(backends.compiled_cache_path(estimator, cpu))
+    backends.step_source_digest.cache_clear()
+    assert paths[0] != paths[1] and paths[0].parent == paths[1].parent == tmp_path / "compiled"

@@ -9,6 +9,9 @@ state; with the eager :class:`phase_rl.serving.step.EagerStep` they are the ``to
 
 from __future__ import annotations
 
+import functools
+import hashlib
+import importlib
 import io
 import logging
 import math
@@ -243,13 +246,29 @@ def aot_compile(module: torch.nn.Module, example_inputs: tuple[torch.Tensor, ...
         return torch._inductor.aoti_load_package(package).loader
 
 
+STEP_PACKAGES = ("phase_rl.modules", "phase_rl.serving", "phase_rl.signal")  # the code a compiled step is traced from
+
+
+@functools.cache
+def step_source_digest() -> str:
+    """The sha256 of the source files of ``STEP_PACKAGES``: a compiled step is the code it was
+    traced from, so another version of that code (an upgrade, a local edit) compiles anew."""
+    digest = hashlib.sha256()
+    for name in STEP_PACKAGES:
+        for path in sorted(Path(importlib.import_module(name).__file__).parent.glob("*.py")):
+            digest.update(f"{name}.{path.stem}".encode())
+            digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
 def compiled_cache_path(estimator: TrainedEstimator, device: torch.device) -> Path:
     """Where the compiled step of ``estimator`` on ``device`` (any number of trajectories) is cached:
     ``$PHASE_RL_CACHE`` (default ``~/.cache/phase_rl``) ``/compiled/<key>.pt2``, the key a hash
-    of the weights and config, the torch version, the machine and the device, so that a package
-    is only reused where it was built for."""
+    of the weights and config, the step's source (:func:`step_source_digest`), the torch version,
+    the machine and the device, so that a package is only reused where it was built for."""
     digest = state_digest(estimator)
     digest.update(repr((estimator.config, estimator.normaliser, estimator.rate)).encode())
+    digest.update(step_source_digest().encode())
     digest.update(f"{torch.__version__}|{platform.machine()}|{platform.processor()}|{sys.version_info[:2]}".encode())
     digest.update(f"dynamic|{device}".encode())
     root = Path(os.environ.get("PHASE_RL_CACHE") or Path.home() / ".cache" / "phase_rl").expanduser()
