@@ -59,6 +59,7 @@ def test_unknown_stage_is_refused_before_work(tmp_path):
 
 @pytest.mark.parametrize("override, key", [("model.features.scale=bogus", "model.features.scale"),
                                            ("model.features.handover_s=0", "model.features.handover_s"),
+                                           ("model.features.handover_s=inf", "model.features.handover_s"),
                                            ("trainer.supervised.loss=l1", "trainer.supervised.loss"),
                                            ("trainer.supervised.init_checkpoint=missing.pt",
                                             "trainer.supervised.init_checkpoint"),

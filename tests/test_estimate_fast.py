@@ -3,8 +3,6 @@ gives the phases of the streaming step, sample by sample: 1e-5 rad, NaN at the s
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 import torch
@@ -19,22 +17,28 @@ SHIPPED = TrainedEstimator.load()
 TOLERANCE = 1e-5  # rad
 
 
-def with_handover(handover_s: float) -> TrainedEstimator:
-    """The shipped estimator served with another ``model.features.handover_s``."""
+def served_with(**features) -> TrainedEstimator:
+    """The shipped estimator served with these ``model.features`` options."""
     estimator = TrainedEstimator.load()
-    estimator.config.features.handover_s = handover_s
+    for name, value in features.items():
+        setattr(estimator.config.features, name, value)
     return estimator
 
 
 def markers(seconds: float, rate: float = 100.0) -> np.ndarray:
-    """Three moving markers and a near-still one (0.5 mm against 1 mm of noise) ``[T, 4, 3]``
-    (other frequencies, amplitudes and axes), with gaps:
-    a short one, one longer than the whole cycle's CYCLE_GAP_S, one sample, one at the end."""
+    """Three moving markers, a near-still one (0.5 mm against 1 mm of noise) and one whose centre
+    drifts along its axis (by 50 mm, a 20 s period), ``[T, 5, 3]`` (other frequencies, amplitudes
+    and axes), with gaps: a short one, one longer than the whole cycle's CYCLE_GAP_S, one sample,
+    one at the end."""
+    drift_axis = np.array([0.6, 0.3, 0.74]) / np.linalg.norm([0.6, 0.3, 0.74])
+    drifting = oscillation(seconds, rate, frequency=1.2, amplitude=0.1, seed=5)
+    drifting += 0.05 * np.sin(2 * np.pi * 0.05 * np.arange(len(drifting)) / rate)[:, None] * drift_axis
     positions = np.stack([
         oscillation(seconds, rate, frequency=0.8, seed=1),
         oscillation(seconds, rate, frequency=1.3, amplitude=0.03, seed=2, axis=(0.1, 0.9, 0.2)),
         oscillation(seconds, rate, frequency=0.5, amplitude=0.25, seed=3, axis=(0.7, -0.7, 0.1)),
         oscillation(seconds, rate, frequency=0.7, amplitude=0.0005, seed=4, axis=(0.0, 0.2, 1.0)),  # near-still
+        drifting,
     ], 1)
     at = lambda seconds: int(seconds * rate)
     positions[at(2.6): at(2.75), 0] = np.nan
@@ -60,9 +64,9 @@ def assert_same_phases(fast: np.ndarray, reference: np.ndarray) -> None:
     assert np.nanmax(difference) <= TOLERANCE, f"{np.nanmax(difference):.2e} rad"
 
 
-@pytest.mark.parametrize("estimator, samples", [(SHIPPED, 200), (with_handover(20.0), 200), (with_handover(math.inf), 200),
-                                                (untrained(streaming=False), 20)],
-                         ids=["shipped-buffer-200", "handover-20-buffer-200", "kept-cycle-centre-buffer-200",
+@pytest.mark.parametrize("estimator, samples", [(SHIPPED, 200), (served_with(drift_gate=False), 200),
+                                                (served_with(drift_gate=True), 200), (untrained(streaming=False), 20)],
+                         ids=["shipped-buffer-200", "no-drift-gate-buffer-200", "drift-gate-buffer-200",
                               "window-network-buffer-20"])
 def test_estimate_equals_the_streaming_step(estimator, samples):
     """Several markers at once, through gaps, after a long buffer and after a short one (whose
@@ -78,6 +82,14 @@ def test_estimate_equals_the_streaming_step(estimator, samples):
     single = online.estimate(positions[:, 1])  # one marker, [T, 3]
     assert single.shape == (len(positions),)
     assert_same_phases(single, reference[:, 1])
+
+
+def test_the_drift_gate_acts_on_the_drifting_marker():
+    """The drifting marker of ``markers`` opens the gate: its phases change with it."""
+    positions = markers(seconds=20.0)[:, 4]
+    gated, plain = (OnlinePhaseEstimator(served_with(drift_gate=on), calibration_samples=200, backend="torch").estimate(positions)
+                    for on in (True, False))
+    assert np.nanmean(np.abs(np.angle(np.exp(1j * (gated - plain))))) > 0.05  # 0.11 rad on average
 
 
 def test_estimate_of_another_rate_is_the_step_at_the_model_rate_mapped_back():
@@ -102,12 +114,12 @@ def test_whole_recording_calibration_equals_the_offline_step():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("samples", [200, 3])
-@pytest.mark.parametrize("handover_s", [20.0, math.inf], ids=["handover-20", "kept-cycle-centre"])
-def test_a_long_recording_equals_the_streaming_step(samples, handover_s):
-    """45 s: the hand-over ends (20 s of evidence) and the running statistics go on alone, or the
-    whole-cycle centre is kept for good (``handover_s: .inf``)."""
+@pytest.mark.parametrize("drift_gate", [False, True], ids=["no-drift-gate", "drift-gate"])
+def test_a_long_recording_equals_the_streaming_step(samples, drift_gate):
+    """45 s: the hand-over ends (20 s of evidence) and the running statistics go on alone, or,
+    with the drift gate, the whole cycles are timed to the end."""
     positions = markers(seconds=45.0)
-    online = OnlinePhaseEstimator(with_handover(handover_s), calibration_samples=samples, backend="torch")
+    online = OnlinePhaseEstimator(served_with(drift_gate=drift_gate), calibration_samples=samples, backend="torch")
     reference, reference_measured = stepped(online, positions)
     assert_same_phases(online.estimate(positions), reference)
     np.testing.assert_array_equal(online.measured, reference_measured)

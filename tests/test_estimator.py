@@ -107,13 +107,13 @@ def test_checkpoint_round_trip_and_errors(tmp_path, make_oscillation):
 
 
 def test_checkpoint_from_before_the_hand_over_keeps_its_features(tmp_path, make_oscillation):
-    """A checkpoint saved before ``handover_s`` and the first-cycle options existed was trained
-    on the running mean alone: it loads with all three off."""
+    """A checkpoint saved before ``handover_s``, the first-cycle options and the drift gate existed
+    was trained on the running mean alone: it loads with them off."""
     estimator = untrained()  # the schema's defaults: the shipped estimator's features
     path = tmp_path / "estimator.pt"
     estimator.save(path)
     payload = torch.load(path, weights_only=False)
-    first_cycle = ("handover_s", "half_cycle_centre", "harmonic_centre")
+    first_cycle = ("handover_s", "half_cycle_centre", "harmonic_centre", "drift_gate")
     features = {k: v for k, v in payload["config"]["features"].items() if k not in first_cycle}
     torch.save({**payload, "config": {**payload["config"], "features": features}}, tmp_path / "old.pt")
     old = TrainedEstimator.load(tmp_path / "old.pt")

@@ -172,19 +172,19 @@ def served_with(**features) -> OnlinePhaseEstimator:
 
 
 def census_sign_test(change: OnlinePhaseEstimator, baseline: OnlinePhaseEstimator, seed: int,
-                     alternative: str) -> float:
-    """Exact one-sided sign test on the strokes of ``stroke_census(200, seed)`` where ``change``
+                     alternative: str, count: int = 200) -> float:
+    """Exact one-sided sign test on the strokes of ``stroke_census(count, seed)`` where ``change``
     and ``baseline`` disagree on the property (``alternative``: "greater", the change fails more;
     "less", fewer); prints the counts and returns p."""
     fails = {"change": [], "baseline": []}
-    for parameters in stroke_census(200, seed):
+    for parameters in stroke_census(count, seed):
         positions, latent = stroke(*parameters)
         fails["change"].append(largest_excess_jump(positions, latent, change) > JUMP)
         fails["baseline"].append(largest_excess_jump(positions, latent, baseline) > JUMP)
     on, off = np.asarray(fails["change"]), np.asarray(fails["baseline"])
     only_on, only_off = int((on & ~off).sum()), int((off & ~on).sum())
     p = binomtest(only_on, only_on + only_off, 0.5, alternative=alternative).pvalue if only_on + only_off else 1.0
-    print(f"\nstrokes failing the property, of 200: {int(on.sum())} with the change, {int(off.sum())} without; "
+    print(f"\nstrokes failing the property, of {count}: {int(on.sum())} with the change, {int(off.sum())} without; "
           f"{only_on} only with, {only_off} only without; sign test ({alternative}): p = {p:.2g}")
     return p
 
@@ -198,8 +198,9 @@ def test_the_buffer_statistics_start_fails_no_more_strokes():
 
 
 @pytest.mark.slow
-def test_the_kept_cycle_centre_fails_fewer_strokes():
-    """Record 056's criterion (i): on 200 fresh strokes, the whole-cycle centre kept after the
-    buffer (``model.features.handover_s: .inf``) fails the property on significantly fewer
-    strokes than the centre handed over to the running mean in 20 s."""
-    assert census_sign_test(served_with(handover_s=math.inf), served_with(handover_s=20.0), 20270203, "less") < 0.05
+def test_the_drift_gate_fails_fewer_strokes():
+    """Record 058's criterion (i): on 1000 fresh strokes, the drift gate on the whole-cycle centre
+    (``model.features.drift_gate``) fails the property on significantly fewer strokes than the
+    plain hand-over to the running mean."""
+    p = census_sign_test(served_with(drift_gate=True), served_with(drift_gate=False), 20270303, "less", count=1000)
+    assert p < 0.05

@@ -32,6 +32,7 @@ from phase_rl.signal.circular import (
 from phase_rl.signal.features import (
     FeatureConfig,
     FeatureState,
+    drift_gate,
     feature_step,
     features_offline,
     running_centre,
@@ -484,30 +485,59 @@ class TestFeatures:
         assert state.cycle[3] == 1
         assert float((running_centre(state, RATE, config) - true_centre).norm()) < 0.002
 
-    def test_a_kept_whole_cycle_centre_follows_a_drifting_centre(self):
-        """``handover_s: .inf`` (record 056): after a buffer the centre stays the whole-cycle mean,
-        which lags a drift by about a cycle, where the running mean (3 s, twice) it hands over to
-        lags by seconds; a whole-trajectory calibration keeps the running mean either way."""
-        n = 3000
+    @staticmethod
+    def _drifting(n: int, drift_m: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """A calibrated stroke whose centre drifts by ``drift_m`` along the axis (a 20 s period),
+        after a 200-sample buffer: positions ``[n, 3]`` and the true centre along x ``[n]``."""
         t = torch.arange(n, dtype=torch.float64) / RATE
-        drift = 0.05 * torch.sin(2 * math.pi * 0.05 * t)  # 50 mm along the axis, a 20 s period
+        drift = drift_m * torch.sin(2 * math.pi * 0.05 * t)
         stroke = calibrated_sine(n)
         stroke[:, 0] += drift
         start = stroke[:200].mean(0)
-        offset, truth = stroke - start, drift - start[0]
+        return stroke - start, drift - start[0]
 
-        def centre_error(config):
-            state, errors = FeatureState.initial((), config, torch.float64, calibration_samples=200), []
-            for k in range(n):
-                _, _, state = feature_step(state, offset[k], RATE, config)
-                errors.append(float(running_centre(state, RATE, config)[0] - truth[k]))
-            return np.abs(errors[1000:]).mean()  # 10-30 s: the hand-over is mostly done
+    @staticmethod
+    def _centres(offset: torch.Tensor, config: FeatureConfig) -> tuple[torch.Tensor, torch.Tensor]:
+        """The centre along x ``[n]`` and the drift gate ``[n]`` after each sample, after a 200-sample buffer."""
+        state, centres, gates = FeatureState.initial((), config, torch.float64, calibration_samples=200), [], []
+        for k in range(len(offset)):
+            _, _, state = feature_step(state, offset[k], RATE, config)
+            centres.append(running_centre(state, RATE, config)[0])
+            gates.append(state.drift_gate)
+        return torch.stack(centres), torch.stack(gates)
 
-        kept, handed_over = plain_features(handover_s=math.inf), plain_features(handover_s=20.0)
-        assert centre_error(kept) < 0.6 * centre_error(handed_over)  # 15 against 34 mm
+    def test_the_drift_gate_takes_a_drifting_centre_from_the_whole_cycle(self):
+        """``drift_gate`` (record 058): where the running mean (3 s, twice) lags a drift, the centre
+        is the whole-cycle mean, which lags it by about a cycle; after a whole-trajectory
+        calibration nothing changes."""
+        offset, truth = self._drifting(3000, 0.05)  # 50 mm along the axis
+        gated, handed_over = plain_features(handover_s=20.0, drift_gate=True), plain_features(handover_s=20.0)
+        centre, gate = self._centres(offset, gated)
+        error = (centre - truth)[1000:].abs().mean()  # 10-30 s: the hand-over is mostly done
+        assert error < 0.6 * (self._centres(offset, handed_over)[0] - truth)[1000:].abs().mean()  # 15 against 34 mm
+        assert gate[0] == 0.0 and gate[1000:].max() == 1.0  # shut until a whole cycle has been timed, then open
         frame = torch.eye(3, dtype=torch.float64)
-        torch.testing.assert_close(features_offline(offset, RATE, kept, frame, None)[0],
+        torch.testing.assert_close(features_offline(offset, RATE, gated, frame, None)[0],
                                    features_offline(offset, RATE, handed_over, frame, None)[0], equal_nan=True)
+
+    def test_the_drift_gate_stays_shut_where_the_centre_holds_still(self):
+        offset, _ = self._drifting(3000, 0.0)
+        gated, handed_over = plain_features(handover_s=20.0, drift_gate=True), plain_features(handover_s=20.0)
+        assert self._centres(offset, gated)[1].max() == 0.0
+        frame = torch.eye(3, dtype=torch.float64)
+        torch.testing.assert_close(features_offline(offset, RATE, gated, frame, 200)[0],
+                                   features_offline(offset, RATE, handed_over, frame, 200)[0], equal_nan=True)
+
+    def test_the_drift_gate_opens_with_the_lag_and_shuts_at_a_stop(self):
+        """0 below 0.1 amplitudes of lag, 1 above 0.2, linear between; a whole cycle one of whose
+        halves lasts over 3 times the other (a stop inside it) shuts it."""
+        state = FeatureState.initial((5,), plain_features(handover_s=20.0, drift_gate=True), torch.float64)
+        amplitude = float(torch.sqrt(2 * state.mean_square[0]))
+        mean = torch.zeros(5, 3, dtype=torch.float64)
+        mean[:, 0] = -amplitude * torch.tensor([0.05, 0.15, 0.3, 0.3, 0.3], dtype=torch.float64)  # behind, or ahead: |lag|
+        half = torch.tensor([50.0, 50.0, 50.0, 149.0, 151.0], dtype=torch.float64)
+        gate = drift_gate(state, mean, half, torch.full((5,), 50.0, dtype=torch.float64))
+        torch.testing.assert_close(gate, torch.tensor([0.0, 0.5, 1.0, 1.0, 0.0], dtype=torch.float64))
 
     def test_whole_cycle_mean_bridges_a_short_gap_and_forgets_a_long_one(self):
         config = plain_features(handover_s=20.0)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from enum import StrEnum
 
@@ -46,16 +47,24 @@ class FeatureConfig:
     # from the buffer's own, not the priors' (weighted in from MIN_EVIDENCE to BUFFER_STATISTICS_S)
     # (docs/decisions/051-buffer-statistics-protocol.md)
     buffer_statistics: bool = True
+    # after a buffer, once a whole cycle has been timed: the features are taken around its mean, not the
+    # running mean, wherever the running mean lags it by DRIFT_GATE_LAG amplitudes (a drifting centre),
+    # for the whole stream (docs/decisions/058-drift-gate-protocol.md)
+    drift_gate: bool = False
 
     def __post_init__(self) -> None:
         if self.scale not in SCALES:
             raise PhaseRLError(f"model.features.scale: must be one of {SCALES}, got {self.scale!r}")
         self.scale = Scale(self.scale).value  # a plain str, as checkpoints save it
-        if self.handover_s is not None and not self.handover_s > 0:
-            raise PhaseRLError(f"model.features.handover_s: must be > 0 s or null, got {self.handover_s!r}")
+        if self.handover_s is not None and not 0 < self.handover_s < math.inf:
+            raise PhaseRLError(f"model.features.handover_s: must be a finite number of seconds > 0, or null, "
+                               f"got {self.handover_s!r}")
         if self.half_cycle_centre and self.handover_s is None:
             raise PhaseRLError("model.features.half_cycle_centre: needs handover_s (the turning points are "
                                "timed with the whole-cycle centre), got handover_s=null")
+        if self.drift_gate and self.handover_s is None:
+            raise PhaseRLError("model.features.drift_gate: needs handover_s (it gates the whole-cycle centre), "
+                               "got handover_s=null")
         if self.harmonic_centre and not self.half_cycle_centre:
             raise PhaseRLError("model.features.harmonic_centre: needs half_cycle_centre (it ends at the second "
                                "turning point), got half_cycle_centre=false")

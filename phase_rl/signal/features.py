@@ -88,6 +88,8 @@ class FeatureState:
     last_half: torch.Tensor  # [..., 4] the same over the half cycle before (number 0: none)
     cycle: torch.Tensor  # [..., 4] mean over the last whole cycle (two half cycles), and 1 once there is one
     side: torch.Tensor  # [...] +1 / -1: above / below the centre by CYCLE_LEVEL at last; 0: not yet
+    # the drift gate (drift_gate), set at each whole cycle: 1 where the running mean lags it, 0 else
+    drift_gate: torch.Tensor  # [...]
     # the first cycle's turning points on the running axis (kept at 0 unless half_cycle_centre is set)
     # [..., 10] the highest and lowest sample (position, projection); the first sample's projection,
     # and the evidence before it (what the calibration stood for)
@@ -128,6 +130,7 @@ class FeatureState:
             last_half=torch.zeros(*batch_shape, 4, dtype=dtype, device=device),
             cycle=torch.zeros(*batch_shape, 4, dtype=dtype, device=device),
             side=torch.zeros(batch_shape, dtype=dtype, device=device),
+            drift_gate=torch.zeros(batch_shape, dtype=dtype, device=device),
             extremes=torch.zeros(*batch_shape, 10, dtype=dtype, device=device),
             turns=torch.zeros(*batch_shape, 3, dtype=dtype, device=device),
             since=torch.zeros(*batch_shape, 10, dtype=dtype, device=device),
@@ -229,8 +232,10 @@ def running_centre(state: FeatureState, rate: float, config: FeatureConfig, with
     if config.handover_s is None:
         return state.centre2
     evidence = state.evidence.unsqueeze(-1)
-    weight = (1.0 - evidence / (config.handover_s * rate)).clamp(min=0.0) * (evidence < UNCALIBRATED_EVIDENCE)
-    weight = weight * state.cycle[..., 3:]
+    weight = (1.0 - evidence / (config.handover_s * rate)).clamp(min=0.0)
+    if config.drift_gate:
+        weight = torch.maximum(weight, state.drift_gate.unsqueeze(-1))
+    weight = weight * (evidence < UNCALIBRATED_EVIDENCE) * state.cycle[..., 3:]
     base = state.centre2
     if config.half_cycle_centre and with_half_cycle:
         weight_half, mean, _ = half_cycle(state, rate)
@@ -379,7 +384,8 @@ def _in_handover(state: FeatureState, rate: float, config: FeatureConfig) -> boo
         return False
     if torch.jit.is_tracing() or torch.compiler.is_compiling() or torch.onnx.is_in_onnx_export():
         return True
-    return bool((state.evidence < min(config.handover_s * rate, UNCALIBRATED_EVIDENCE)).any())
+    limit = UNCALIBRATED_EVIDENCE if config.drift_gate else min(config.handover_s * rate, UNCALIBRATED_EVIDENCE)
+    return bool((state.evidence < limit).any())
 
 
 def _fitting(state: FeatureState, rate: float, config: FeatureConfig) -> bool:
@@ -427,13 +433,38 @@ def _whole_cycle(state: FeatureState, position: torch.Tensor, seen: torch.Tensor
     extra = {}
     if config.half_cycle_centre:
         extra = _turning_points(state, position, seen, level)
+    cycle = torch.where(complete, torch.cat([whole[..., :3] / whole[..., 3:].clamp(min=1), one], -1), state.cycle)
+    if config.drift_gate:
+        extra["drift_gate"] = torch.where(complete[..., 0], drift_gate(state, cycle[..., :3], half[..., 3], last_half[..., 3]),
+                                          state.drift_gate)
     return dict(
         **extra,
         side=side,
-        cycle=torch.where(complete, torch.cat([whole[..., :3] / whole[..., 3:].clamp(min=1), one], -1), state.cycle),
+        cycle=cycle,
         last_half=torch.where(crossing, half, last_half),
         half=torch.where(crossing, here, half + (half[..., 3:] > 0) * here),
     )
+
+
+DRIFT_GATE_LAG = (0.1, 0.2)  # amplitudes: the running mean's lag behind a whole cycle's mean that opens the gate, fully
+DRIFT_GATE_BALANCE = 3.0  # a whole cycle whose one half lasts longer than this times the other holds a stop: gate shut
+
+
+def drift_gate(state: FeatureState, mean: torch.Tensor, half: torch.Tensor, last_half: torch.Tensor) -> torch.Tensor:
+    """The drift gate ``[...]`` at a whole cycle of mean ``mean [..., 3]`` and halves of ``half``
+    and ``last_half`` samples ``[...]``: how far the running mean (``centre2``) lags that mean
+    along the running axis, from 0 at ``DRIFT_GATE_LAG[0]`` amplitudes to 1 at
+    ``DRIFT_GATE_LAG[1]``. A drifting centre opens it, so that the features are taken around
+    the whole cycle's mean, which lags a drift by about a cycle where the running mean (3 s,
+    twice) lags it by seconds; where the two agree the smooth running mean serves. A cycle
+    whose halves differ in length by more than ``DRIFT_GATE_BALANCE`` times holds a stop (its
+    mean is pulled to where the hand stood) and shuts the gate.
+    """
+    amplitude = torch.sqrt(2 * state.mean_square)
+    lag = ((mean - state.centre2) * state.axis).sum(-1).abs() / amplitude
+    low, high = DRIFT_GATE_LAG
+    balanced = torch.maximum(half, last_half) <= DRIFT_GATE_BALANCE * torch.minimum(half, last_half)
+    return ((lag - low) / (high - low)).clamp(0.0, 1.0) * balanced
 
 
 def _turning_points(state: FeatureState, position: torch.Tensor, seen: torch.Tensor, level: torch.Tensor) -> dict:
@@ -503,6 +534,7 @@ def _advanced(state: FeatureState, position: torch.Tensor, seen: torch.Tensor,
         last_half=state.last_half,
         cycle=state.cycle,
         side=state.side,
+        drift_gate=state.drift_gate,
         extremes=state.extremes,
         turns=state.turns,
         since=state.since,

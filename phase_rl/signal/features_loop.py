@@ -28,6 +28,8 @@ from phase_rl.signal.config import FeatureConfig
 from phase_rl.signal.features import (
     CYCLE_GAP_S,
     CYCLE_LEVEL,
+    DRIFT_GATE_BALANCE,
+    DRIFT_GATE_LAG,
     FEATURE_DIM,
     HALF_CYCLE_BUFFER_S,
     HARMONIC_BUFFER_S,
@@ -37,7 +39,7 @@ from phase_rl.signal.features import (
 )
 
 _FIELDS = ("last_position", "gap", "frame", "centre", "centre2", "covariance", "axis", "mean_square",
-           "velocity_square", "evidence", "half", "last_half", "cycle", "side")
+           "velocity_square", "evidence", "half", "last_half", "cycle", "side", "drift_gate")
 
 
 def features_of_trajectory(positions: np.ndarray, state: FeatureState, rate: float,
@@ -134,7 +136,8 @@ class _Loop:
         centre = [c + seen_w * (s - c) for c, s in zip(self.centre, safe)]
         w2 = alpha2 if seen else 0.0
         centre2 = [c2 + w2 * (c - c2) for c, c2 in zip(centre, self.centre2)]
-        if self.handover is not None and self.evidence < min(self.handover, UNCALIBRATED_EVIDENCE):
+        limit = UNCALIBRATED_EVIDENCE if self.config.drift_gate else min(self.handover or 0.0, UNCALIBRATED_EVIDENCE)
+        if self.handover is not None and self.evidence < limit:
             self._whole_cycle(safe, seen)
         self.centre, self.centre2, self.evidence = centre, centre2, evidence
         running = self._running_centre()
@@ -156,7 +159,8 @@ class _Loop:
         """:func:`running_centre` (its half-cycle term is 0 here)."""
         if self.handover is None:
             return self.centre2
-        weight = max(1.0 - self.evidence / self.handover, 0.0) * (self.evidence < UNCALIBRATED_EVIDENCE) * self.cycle[3]
+        weight = max(1.0 - self.evidence / self.handover, self.drift_gate if self.config.drift_gate else 0.0, 0.0)
+        weight *= (self.evidence < UNCALIBRATED_EVIDENCE) * self.cycle[3]
         return [b + weight * (c - b) for b, c in zip(self.centre2, self.cycle[:3])]
 
     def _whole_cycle(self, position: list, seen: bool) -> None:
@@ -177,12 +181,21 @@ class _Loop:
         if crossing and half[3] > 0 and last_half[3] > 0:
             whole = [a + b for a, b in zip(last_half, half)]
             self.cycle = [w / max(whole[3], 1.0) for w in whole[:3]] + [1.0]
+            if self.config.drift_gate:
+                self.drift_gate = self._drift_gate(half[3], last_half[3])
         self.side = side
         if crossing:
             self.last_half, self.half = half, here
         else:
             open_ = 1.0 if half[3] > 0 else 0.0
             self.last_half, self.half = last_half, [h + open_ * e for h, e in zip(half, here)]
+
+    def _drift_gate(self, half: float, last_half: float) -> float:
+        """:func:`drift_gate` at the whole cycle just timed (``self.cycle``)."""
+        lag = abs(_dot([m - c for m, c in zip(self.cycle[:3], self.centre2)], self.axis)) / math.sqrt(2 * self.mean_square)
+        low, high = DRIFT_GATE_LAG
+        balanced = max(half, last_half) <= DRIFT_GATE_BALANCE * min(half, last_half)
+        return min(max((lag - low) / (high - low), 0.0), 1.0) if balanced else 0.0
 
     def _running_frame(self, offset: list, seen_w: float) -> list:
         """The covariance and the axis updated (one power-iteration step, which keeps the axis'
