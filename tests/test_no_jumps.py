@@ -107,12 +107,9 @@ strokes = st.tuples(directions, st.floats(0.02, 0.45), st.floats(0.3, 1.5), st.f
                     st.floats(0.0, 30.0), st.integers(0, 10_000))
 
 
-# derandomize: the same strokes in every run (CI must not depend on a draw). The property does not
-# hold yet: 12 of 200 fresh strokes fail it (record 055), nearly all with a centre drifting by the
-# stroke's amplitude or more, which the running centre (3 s) lags; both tests are strict expected
-# failures, so that a fix shows
-@pytest.mark.xfail(strict=True, reason="known failure (issue 29): a 62 mm diagonal stroke at 1 Hz whose centre drifts "
-                   "by 31 mm steps 1.003 rad")
+# derandomize: the same strokes in every run (CI must not depend on a draw). Fresh draws still find
+# failing strokes: 26 of 1000 (record 059), down from 43 without the drift gate, nearly all with a
+# centre drifting by the stroke's amplitude or more
 @settings(max_examples=8, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(strokes)
 def test_no_jump_beyond_the_motion(parameters):
@@ -121,7 +118,6 @@ def test_no_jump_beyond_the_motion(parameters):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="known failure (issue 29): strokes whose centre drifts by their amplitude or more")
 @settings(max_examples=80, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(strokes)
 def test_no_jump_beyond_the_motion_many_strokes(parameters):

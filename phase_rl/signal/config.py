@@ -50,7 +50,7 @@ class FeatureConfig:
     # after a buffer, once a whole cycle has been timed: the features are taken around its mean, not the
     # running mean, wherever the running mean lags it by DRIFT_GATE_LAG amplitudes (a drifting centre),
     # for the whole stream (docs/decisions/058-drift-gate-protocol.md)
-    drift_gate: bool = False
+    drift_gate: bool = True
 
     def __post_init__(self) -> None:
         if self.scale not in SCALES:

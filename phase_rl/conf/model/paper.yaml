@@ -11,3 +11,4 @@ features:
   half_cycle_centre: false
   harmonic_centre: false
   buffer_statistics: false
+  drift_gate: false
