@@ -37,7 +37,9 @@ Two scalings (``FeatureConfig.scale``):
   centre the features are taken around (:func:`running_centre`) is, once a whole cycle has
   been seen, the mean over the last whole cycle, which is the centre of any periodic
   stroke, symmetric or not; it hands over to the running mean linearly as the evidence
-  grows to ``handover_s`` seconds.
+  grows to ``handover_s`` seconds. With ``drift_gate`` (and ``handover_s``) the whole-cycle
+  centre serves for the rest of the stream wherever the running mean lags it, as it does
+  behind a drifting centre (:func:`drift_gate`).
 
   With ``half_cycle_centre`` (and ``handover_s``), after a buffer shorter than
   ``HALF_CYCLE_BUFFER_S``, the centre and the position amplitude are, from the second
