@@ -65,9 +65,10 @@ def assert_same_phases(fast: np.ndarray, reference: np.ndarray) -> None:
 
 
 @pytest.mark.parametrize("estimator, samples", [(SHIPPED, 200), (served_with(drift_gate=False), 200),
-                                                (served_with(drift_gate=True), 200), (untrained(streaming=False), 20)],
+                                                (served_with(drift_gate=True), 200), (served_with(cycle_timing="turns"), 200),
+                                                (served_with(cycle_timing="turns"), 3), (untrained(streaming=False), 20)],
                          ids=["shipped-buffer-200", "no-drift-gate-buffer-200", "drift-gate-buffer-200",
-                              "window-network-buffer-20"])
+                              "turn-timing-buffer-200", "turn-timing-buffer-3", "window-network-buffer-20"])
 def test_estimate_equals_the_streaming_step(estimator, samples):
     """Several markers at once, through gaps, after a long buffer and after a short one (whose
     first-cycle options the fast path runs through the step itself)."""
@@ -114,12 +115,13 @@ def test_whole_recording_calibration_equals_the_offline_step():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("samples", [200, 3])
-@pytest.mark.parametrize("drift_gate", [False, True], ids=["no-drift-gate", "drift-gate"])
-def test_a_long_recording_equals_the_streaming_step(samples, drift_gate):
+@pytest.mark.parametrize("features", [{"drift_gate": False}, {"drift_gate": True}, {"cycle_timing": "turns"}],
+                         ids=["no-drift-gate", "drift-gate", "turn-timing"])
+def test_a_long_recording_equals_the_streaming_step(samples, features):
     """45 s: the hand-over ends (20 s of evidence) and the running statistics go on alone, or,
     with the drift gate, the whole cycles are timed to the end."""
     positions = markers(seconds=45.0)
-    online = OnlinePhaseEstimator(served_with(drift_gate=drift_gate), calibration_samples=samples, backend="torch")
+    online = OnlinePhaseEstimator(served_with(**features), calibration_samples=samples, backend="torch")
     reference, reference_measured = stepped(online, positions)
     assert_same_phases(online.estimate(positions), reference)
     np.testing.assert_array_equal(online.measured, reference_measured)

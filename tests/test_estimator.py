@@ -121,7 +121,7 @@ def test_checkpoint_from_before_the_hand_over_keeps_its_features(tmp_path, make_
     assert TrainedEstimator.load(path).config.features.handover_s == 20.0
     positions = torch.from_numpy(make_oscillation(seconds=6)[None])
     without = untrained()
-    without.config.features = FeatureConfig(handover_s=None, half_cycle_centre=False, harmonic_centre=False)
+    without.config.features = FeatureConfig(handover_s=None, half_cycle_centre=False, harmonic_centre=False, drift_gate=False)
     torch.testing.assert_close(estimate_offline(old, positions, 3)[0], estimate_offline(without, positions, 3)[0], equal_nan=True)
     assert not torch.allclose(estimate_offline(old, positions, 3)[0], estimate_offline(estimator, positions, 3)[0], equal_nan=True)
 

@@ -385,9 +385,10 @@ ADAPTIVE_SCALES = [s for s in getattr(features_module, "SCALES", ("none", "runni
 
 
 def plain_features(**options) -> FeatureConfig:
-    """A FeatureConfig with the first-cycle options (half_cycle_centre, harmonic_centre) off
-    unless ``options`` turn them on: the schema's defaults, the shipped estimator's, have them on."""
-    return FeatureConfig(**{"half_cycle_centre": False, "harmonic_centre": False, **options})
+    """A FeatureConfig with the first-cycle options (half_cycle_centre, harmonic_centre) and the
+    drift gate off unless ``options`` turn them on: the schema's defaults, the shipped
+    estimator's, have them on."""
+    return FeatureConfig(**{"half_cycle_centre": False, "harmonic_centre": False, "drift_gate": False, **options})
 
 
 def calibrated_sine(n: int = 4000, amplitude: float = 0.1, seed: int = 0) -> torch.Tensor:
@@ -538,6 +539,31 @@ class TestFeatures:
         half = torch.tensor([50.0, 50.0, 50.0, 149.0, 151.0], dtype=torch.float64)
         gate = drift_gate(state, mean, half, torch.full((5,), 50.0, dtype=torch.float64))
         torch.testing.assert_close(gate, torch.tensor([0.0, 0.5, 1.0, 1.0, 0.0], dtype=torch.float64))
+
+    @staticmethod
+    def _renewals(offset: torch.Tensor, config: FeatureConfig) -> int:
+        """How many whole cycles are timed over ``offset`` after a 200-sample buffer."""
+        state, renewals, last = FeatureState.initial((), config, torch.float64, calibration_samples=200), 0, None
+        for k in range(len(offset)):
+            _, _, state = feature_step(state, offset[k], RATE, config)
+            if state.cycle[3] > 0 and (last is None or not torch.equal(state.cycle, last)):
+                renewals, last = renewals + 1, state.cycle.clone()
+        return renewals
+
+    def test_turns_time_the_cycles_of_a_stroke_its_centre_runs_from(self):
+        """``cycle_timing: turns`` times each half cycle at its turn, back ``TURN_LEVEL``
+        amplitudes from the extreme, where the crossings of a level around the centre stop once
+        the centre lags a drift (40 mm/s here) by more than the level; where nothing drifts
+        both time every half cycle."""
+        n = 1200  # 12 s at 0.6 +- 0.2 Hz: 14 half cycles
+        t = torch.arange(n, dtype=torch.float64) / RATE
+        still = calibrated_sine(n)
+        drifting = still.clone()
+        drifting[:, 0] += 0.04 * t
+        turns, crossings = (plain_features(handover_s=20.0, cycle_timing=timing) for timing in ("turns", "crossings"))
+        assert self._renewals(drifting - drifting[:200].mean(0), turns) >= 8
+        assert self._renewals(drifting - drifting[:200].mean(0), crossings) <= 3
+        assert abs(self._renewals(still - still[:200].mean(0), turns) - self._renewals(still - still[:200].mean(0), crossings)) <= 1
 
     def test_whole_cycle_mean_bridges_a_short_gap_and_forgets_a_long_one(self):
         config = plain_features(handover_s=20.0)

@@ -129,7 +129,7 @@ def test_model_options_train_the_shipped_and_the_papers_features():
     assert OmegaConf.to_container(compose_config().model.features) == saved
     paper = OmegaConf.to_container(compose_config("model=paper").model.features)
     assert paper == {**saved, "scale": "none", "handover_s": None, "half_cycle_centre": False, "harmonic_centre": False,
-                     "buffer_statistics": False}
+                     "buffer_statistics": False, "drift_gate": False}
 
 
 def constant_fit(angles: torch.Tensor, kind: str) -> torch.Tensor:

@@ -148,7 +148,7 @@ def _config_of(path: Path, saved: dict) -> EstimatorConfig:
     # checkpoints saved before the centre's hand-over and the first-cycle options were added
     # were trained without them (off, the defaults of their time)
     features = {"handover_s": None, "half_cycle_centre": False, "harmonic_centre": False, "drift_gate": False,
-                **raw.pop("features", {})}
+                "cycle_timing": "crossings", **raw.pop("features", {})}
     # an option removed after commit 3eb1a25 (a rejected experiment): dropped where it was off
     if features.pop("whole_cycle_centre", False):
         raise CheckpointError(f"{path}: saved with model.features.whole_cycle_centre=True, which this version of "

@@ -20,6 +20,17 @@ class Scale(StrEnum):
 SCALES = tuple(scale.value for scale in Scale)
 
 
+class CycleTiming(StrEnum):
+    """How the whole cycles are timed (phase_rl.signal.features): ``crossings`` of a level
+    around the centre, or ``turns`` (back from the extreme since the last turn)."""
+
+    crossings = "crossings"
+    turns = "turns"
+
+
+CYCLE_TIMINGS = tuple(timing.value for timing in CycleTiming)
+
+
 @dataclass
 class FeatureConfig:
     """How positions become features (saved with every checkpoint). Defaults: the shipped
@@ -51,11 +62,18 @@ class FeatureConfig:
     # running mean, wherever the running mean lags it by DRIFT_GATE_LAG amplitudes (a drifting centre),
     # for the whole stream (docs/decisions/058-drift-gate-protocol.md)
     drift_gate: bool = True
+    # how the whole cycles are timed: "crossings" of +-CYCLE_LEVEL amplitudes around the centre, or "turns",
+    # once back TURN_LEVEL amplitudes from the extreme since the last turn, which need no centre
+    # (docs/decisions/060-turn-timing-protocol.md)
+    cycle_timing: CycleTiming = CycleTiming.crossings
 
     def __post_init__(self) -> None:
         if self.scale not in SCALES:
             raise PhaseRLError(f"model.features.scale: must be one of {SCALES}, got {self.scale!r}")
         self.scale = Scale(self.scale).value  # a plain str, as checkpoints save it
+        if self.cycle_timing not in CYCLE_TIMINGS:
+            raise PhaseRLError(f"model.features.cycle_timing: must be one of {CYCLE_TIMINGS}, got {self.cycle_timing!r}")
+        self.cycle_timing = CycleTiming(self.cycle_timing).value
         if self.handover_s is not None and not 0 < self.handover_s < math.inf:
             raise PhaseRLError(f"model.features.handover_s: must be a finite number of seconds > 0, or null, "
                                f"got {self.handover_s!r}")

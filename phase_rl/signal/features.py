@@ -89,7 +89,10 @@ class FeatureState:
     half: torch.Tensor  # [..., 4] sum of the positions since the last crossing, and their number
     last_half: torch.Tensor  # [..., 4] the same over the half cycle before (number 0: none)
     cycle: torch.Tensor  # [..., 4] mean over the last whole cycle (two half cycles), and 1 once there is one
-    side: torch.Tensor  # [...] +1 / -1: above / below the centre by CYCLE_LEVEL at last; 0: not yet
+    # +1 / -1: above / below the centre by CYCLE_LEVEL at last (cycle_timing "crossings"), or rising /
+    # falling since the last turn ("turns"); 0: not yet
+    side: torch.Tensor  # [...]
+    since_turn: torch.Tensor  # [..., 2] the highest and lowest position on the running axis since the last turn
     # the drift gate (drift_gate), set at each whole cycle: 1 where the running mean lags it, 0 else
     drift_gate: torch.Tensor  # [...]
     # the first cycle's turning points on the running axis (kept at 0 unless half_cycle_centre is set)
@@ -132,6 +135,7 @@ class FeatureState:
             last_half=torch.zeros(*batch_shape, 4, dtype=dtype, device=device),
             cycle=torch.zeros(*batch_shape, 4, dtype=dtype, device=device),
             side=torch.zeros(batch_shape, dtype=dtype, device=device),
+            since_turn=torch.zeros(*batch_shape, 2, dtype=dtype, device=device),
             drift_gate=torch.zeros(batch_shape, dtype=dtype, device=device),
             extremes=torch.zeros(*batch_shape, 10, dtype=dtype, device=device),
             turns=torch.zeros(*batch_shape, 3, dtype=dtype, device=device),
@@ -425,16 +429,19 @@ def _whole_cycle(state: FeatureState, position: torch.Tensor, seen: torch.Tensor
     half = torch.where(kept, state.half + (state.half[..., 3:] > 0) * bridge, 0.0)
     last_half = torch.where(kept, state.last_half, 0.0)
 
-    # (timed around the centre without the half cycle's, which then cannot keep itself from being replaced)
-    along = ((position - running_centre(state, rate, config, with_half_cycle=False)) * state.axis).sum(-1)
     level = CYCLE_LEVEL * torch.sqrt(2 * state.mean_square)
-    side = torch.where(seen & (along > level), 1.0, torch.where(seen & (along < -level), -1.0, state.side))
+    extra = {}
+    if config.cycle_timing == "turns":
+        side, extra["since_turn"] = _turned(state, position, seen)
+    else:
+        # (timed around the centre without the half cycle's, which then cannot keep itself from being replaced)
+        along = ((position - running_centre(state, rate, config, with_half_cycle=False)) * state.axis).sum(-1)
+        side = torch.where(seen & (along > level), 1.0, torch.where(seen & (along < -level), -1.0, state.side))
     crossing = ((side != state.side) & (state.side != 0)).unsqueeze(-1)
     whole = last_half + half
     complete = crossing & (half[..., 3:] > 0) & (last_half[..., 3:] > 0)
-    extra = {}
     if config.half_cycle_centre:
-        extra = _turning_points(state, position, seen, level)
+        extra.update(_turning_points(state, position, seen, level))
     cycle = torch.where(complete, torch.cat([whole[..., :3] / whole[..., 3:].clamp(min=1), one], -1), state.cycle)
     if config.drift_gate:
         extra["drift_gate"] = torch.where(complete[..., 0], drift_gate(state, cycle[..., :3], half[..., 3], last_half[..., 3]),
@@ -446,6 +453,28 @@ def _whole_cycle(state: FeatureState, position: torch.Tensor, seen: torch.Tensor
         last_half=torch.where(crossing, half, last_half),
         half=torch.where(crossing, here, half + (half[..., 3:] > 0) * here),
     )
+
+
+TURN_LEVEL = 1.0  # amplitudes: a turn is timed once the position is back this far from its extreme since the last
+
+
+def _turned(state: FeatureState, position: torch.Tensor, seen: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(side ``[...]``, since_turn ``[..., 2]``) after ``position`` for ``cycle_timing: turns``:
+    the half cycles are timed at the turns, once the position on the running axis is back
+    ``TURN_LEVEL`` amplitudes from its highest (then falling, -1) or lowest (rising, +1) since
+    the last turn. Unlike the crossings of a level around the centre, the turns need no
+    centre: a centre that lags a drift by more than the level cannot stop the timing."""
+    along = (position * state.axis).sum(-1)
+    level = TURN_LEVEL * torch.sqrt(2 * state.mean_square)
+    first = state.gap == 0  # the first sample seen since the start
+    high = torch.where(first, along, torch.maximum(state.since_turn[..., 0], along))
+    low = torch.where(first, along, torch.minimum(state.since_turn[..., 1], along))
+    fall = seen & (state.side >= 0) & (along < high - level)
+    rise = seen & (state.side <= 0) & (along > low + level) & ~fall
+    turned = fall | rise
+    side = torch.where(fall, -1.0, torch.where(rise, 1.0, state.side))
+    since = torch.stack([torch.where(turned, along, high), torch.where(turned, along, low)], -1)
+    return side, torch.where(seen.unsqueeze(-1), since, state.since_turn)
 
 
 DRIFT_GATE_LAG = (0.1, 0.2)  # amplitudes: the running mean's lag behind a whole cycle's mean that opens the gate, fully
@@ -536,6 +565,7 @@ def _advanced(state: FeatureState, position: torch.Tensor, seen: torch.Tensor,
         last_half=state.last_half,
         cycle=state.cycle,
         side=state.side,
+        since_turn=state.since_turn,
         drift_gate=state.drift_gate,
         extremes=state.extremes,
         turns=state.turns,

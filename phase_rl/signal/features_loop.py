@@ -33,13 +33,14 @@ from phase_rl.signal.features import (
     FEATURE_DIM,
     HALF_CYCLE_BUFFER_S,
     HARMONIC_BUFFER_S,
+    TURN_LEVEL,
     UNCALIBRATED_EVIDENCE,
     FeatureState,
     feature_step,
 )
 
 _FIELDS = ("last_position", "gap", "frame", "centre", "centre2", "covariance", "axis", "mean_square",
-           "velocity_square", "evidence", "half", "last_half", "cycle", "side", "drift_gate")
+           "velocity_square", "evidence", "half", "last_half", "cycle", "side", "since_turn", "drift_gate")
 
 
 def features_of_trajectory(positions: np.ndarray, state: FeatureState, rate: float,
@@ -174,9 +175,12 @@ class _Loop:
             last_half = self.last_half
         else:
             half, last_half = [0.0] * 4, [0.0] * 4
-        along = _dot([p - c for p, c in zip(position, self._running_centre())], self.axis)
-        level = CYCLE_LEVEL * math.sqrt(2 * self.mean_square)
-        side = (1.0 if along > level else -1.0 if along < -level else self.side) if seen else self.side
+        if self.config.cycle_timing == "turns":
+            side = self._turned(position) if seen else self.side
+        else:
+            along = _dot([p - c for p, c in zip(position, self._running_centre())], self.axis)
+            level = CYCLE_LEVEL * math.sqrt(2 * self.mean_square)
+            side = (1.0 if along > level else -1.0 if along < -level else self.side) if seen else self.side
         crossing = side != self.side and self.side != 0
         if crossing and half[3] > 0 and last_half[3] > 0:
             whole = [a + b for a, b in zip(last_half, half)]
@@ -189,6 +193,21 @@ class _Loop:
         else:
             open_ = 1.0 if half[3] > 0 else 0.0
             self.last_half, self.half = last_half, [h + open_ * e for h, e in zip(half, here)]
+
+    def _turned(self, position: list) -> float:
+        """:func:`_turned`'s side after the seen ``position``, ``since_turn`` updated."""
+        along = _dot(position, self.axis)
+        level = TURN_LEVEL * math.sqrt(2 * self.mean_square)
+        first = self._previous_gap == 0
+        high = along if first else max(self.since_turn[0], along)
+        low = along if first else min(self.since_turn[1], along)
+        side = self.side
+        if self.side >= 0 and along < high - level:
+            side, high, low = -1.0, along, along
+        elif self.side <= 0 and along > low + level:
+            side, high, low = 1.0, along, along
+        self.since_turn = [high, low]
+        return side
 
     def _drift_gate(self, half: float, last_half: float) -> float:
         """:func:`drift_gate` at the whole cycle just timed (``self.cycle``)."""
