@@ -65,7 +65,7 @@ class FeatureConfig:
     # how the whole cycles are timed: "crossings" of +-CYCLE_LEVEL amplitudes around the centre, or "turns",
     # once back TURN_LEVEL amplitudes from the extreme since the last turn, which need no centre
     # (docs/decisions/060-turn-timing-protocol.md)
-    cycle_timing: CycleTiming = CycleTiming.crossings
+    cycle_timing: CycleTiming = CycleTiming.turns
 
     def __post_init__(self) -> None:
         if self.scale not in SCALES:
