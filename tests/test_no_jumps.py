@@ -2,9 +2,10 @@
 chose, so a controller fed its phase never sees the phase jump by more than the motion moves.
 
 Random 3-D strokes: any direction (diagonals, where the labels' sign convention is a coin toss,
-included), 20-450 mm peak to peak, 0.3-1.5 Hz, holds at the turning points, a drifting centre.
-The latent phase is known, so the motion's own step is known: the output may not move by more
-than 1 rad beyond it between consecutive samples while the marker is measured.
+included), 20-450 mm peak to peak, 0.3-1.5 Hz, holds of 0-0.6 s at the turning points, a centre
+drifting by 0-30 mm (times a standard normal 3-vector, a 20 s period), 0.5 mm of noise. The
+latent phase is known, so the motion's own step is known: the output may not move by more than
+1 rad beyond it between consecutive samples while the marker is measured.
 """
 
 from __future__ import annotations
@@ -14,8 +15,6 @@ import math
 import numpy as np
 import pytest
 import torch
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
 from scipy.stats import binomtest
 
 from phase_rl.serving.online import OnlinePhaseEstimator
@@ -85,8 +84,10 @@ DIAGONALS = [(1, 1, 0), (1, -1, 0), (0, 1, -1), (1, 1, 1), (-1, 1, 1), (1, 0.98,
 
 
 def stroke_census(count: int, seed: int) -> list[tuple]:
-    """``count`` stroke parameters drawn like ``strokes`` below, from numpy's generator (fresh
-    draws, independent of Hypothesis'): record 052's census."""
+    """``count`` stroke parameters (direction, peak-to-peak amplitude in m, frequency in Hz, hold
+    at the turning points in s, drift in mm, noise seed) from numpy's generator: half of the
+    directions diagonals, the others uniform in the cube (none shorter than 0.2), the rest uniform
+    in the ranges of the module's docstring."""
     rng = np.random.default_rng(seed)
     drawn = []
     for _ in range(count):
@@ -99,30 +100,27 @@ def stroke_census(count: int, seed: int) -> list[tuple]:
     return drawn
 
 
-directions = st.one_of(
-    st.tuples(*[st.floats(-1, 1)] * 3).filter(lambda v: np.linalg.norm(v) > 0.2),
-    st.sampled_from(DIAGONALS),
-)
-strokes = st.tuples(directions, st.floats(0.02, 0.45), st.floats(0.3, 1.5), st.floats(0.0, 0.6),
-                    st.floats(0.0, 30.0), st.integers(0, 10_000))
+def failing_strokes(count: int, seed: int) -> list[str]:
+    """The strokes of ``stroke_census(count, seed)`` that fail the property, each with its step."""
+    failing = []
+    for parameters in stroke_census(count, seed):
+        largest = largest_excess_jump(*stroke(*parameters))
+        if largest > JUMP:
+            failing.append(f"{parameters}: {largest:.3f} rad")
+    return failing
 
 
-# derandomize: the same strokes in every run (CI must not depend on a draw). Fresh draws still find
-# failing strokes: 26 of 1000 (record 059), down from 43 without the drift gate, nearly all with a
-# centre drifting by the stroke's amplitude or more
-@settings(max_examples=8, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
-@given(strokes)
-def test_no_jump_beyond_the_motion(parameters):
-    positions, latent = stroke(*parameters)
-    assert largest_excess_jump(positions, latent) <= JUMP
+# Fixed numpy draws (record 062), the same in every environment: Hypothesis' derandomized examples
+# follow the constants of the code it has imported, so they changed with the code and the test
+# selection. 7 of 1000 fresh strokes fail the property (record 061), nearly all finger-size or slow
+# strokes whose centre drifts by their amplitude or more.
+def test_no_jump_beyond_the_motion():
+    assert failing_strokes(8, 29) == []
 
 
 @pytest.mark.slow
-@settings(max_examples=80, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
-@given(strokes)
-def test_no_jump_beyond_the_motion_many_strokes(parameters):
-    positions, latent = stroke(*parameters)
-    assert largest_excess_jump(positions, latent) <= JUMP
+def test_no_jump_beyond_the_motion_many_strokes():
+    assert failing_strokes(80, 2929) == []
 
 
 def test_a_long_hold_of_a_slow_small_stroke():
@@ -197,6 +195,15 @@ def test_the_buffer_statistics_start_fails_no_more_strokes():
 def test_the_drift_gate_fails_fewer_strokes():
     """Record 058's criterion (i): on 1000 fresh strokes, the drift gate on the whole-cycle centre
     (``model.features.drift_gate``) fails the property on significantly fewer strokes than the
-    plain hand-over to the running mean."""
-    p = census_sign_test(served_with(drift_gate=True), served_with(drift_gate=False), 20270303, "less", count=1000)
-    assert p < 0.05
+    plain hand-over to the running mean (both with the cycles timed by crossings, as then)."""
+    gated, plain = served_with(drift_gate=True, cycle_timing="crossings"), served_with(drift_gate=False, cycle_timing="crossings")
+    assert census_sign_test(gated, plain, 20270303, "less", count=1000) < 0.05
+
+
+@pytest.mark.slow
+def test_the_turns_fail_fewer_strokes():
+    """Record 060's criterion (i): on 1000 fresh strokes, whole cycles timed at the turns
+    (``model.features.cycle_timing: turns``) fail the property on significantly fewer strokes
+    than timed by crossings around the centre, with the drift gate on."""
+    turns, crossings = served_with(cycle_timing="turns"), served_with(cycle_timing="crossings")
+    assert census_sign_test(turns, crossings, 20270403, "less", count=1000) < 0.05

@@ -629,9 +629,11 @@ class TestFeatures:
             plain_features(handover_s=None, half_cycle_centre=True)
 
     @pytest.mark.parametrize("start_phase", [0.0, 1.0, 2.0, 3.0, 4.0, 5.0])
-    def test_half_cycle_centre_hands_over_when_the_whole_cycle_comes(self, start_phase):
+    @pytest.mark.parametrize("timing, within", [("crossings", 1), ("turns", 5)])
+    def test_half_cycle_centre_hands_over_when_the_whole_cycle_comes(self, start_phase, timing, within):
         """On a stroke whose midrange is not its mean, the first whole cycle is timed when it is
-        without the option (within a sample), and its mean takes over: a wrong half-cycle centre
+        without the option (within a sample; at the turns, whose level is in amplitudes taken
+        around the centre, within a few), and its mean takes over: a wrong half-cycle centre
         could not keep itself in place by spoiling the timing."""
         t = torch.arange(700, dtype=torch.float64) / RATE
         theta = start_phase + 2 * math.pi * 0.4 * t
@@ -639,7 +641,8 @@ class TestFeatures:
         stroke = torch.stack([x, 0.02 * torch.sin(theta), torch.zeros_like(x)], -1) + 0.05
         offset = stroke - stroke[:3].mean(0)
         timed = []
-        for config in (plain_features(handover_s=20.0), plain_features(handover_s=20.0, half_cycle_centre=True)):
+        for config in (plain_features(handover_s=20.0, cycle_timing=timing),
+                       plain_features(handover_s=20.0, half_cycle_centre=True, cycle_timing=timing)):
             state, first = FeatureState.initial((), config, torch.float64, calibration_samples=3), None
             for step in range(len(offset)):
                 _, _, state = feature_step(state, offset[step], RATE, config)
@@ -649,7 +652,7 @@ class TestFeatures:
                 assert features_module.half_cycle(state, RATE)[0] == 0
                 torch.testing.assert_close(running_centre(state, RATE, config),
                                            running_centre(state, RATE, config, with_half_cycle=False))
-        assert timed[0] is not None and abs(timed[1] - timed[0]) <= 1
+        assert timed[0] is not None and abs(timed[1] - timed[0]) <= within
 
     @pytest.mark.parametrize("start_phase", [-2.0, 2.0])
     def test_half_cycle_centre_is_the_mean_of_a_stroke_that_dwells_at_one_end(self, start_phase):
