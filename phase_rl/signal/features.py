@@ -39,7 +39,9 @@ Two scalings (``FeatureConfig.scale``):
   stroke, symmetric or not; it hands over to the running mean linearly as the evidence
   grows to ``handover_s`` seconds. With ``drift_gate`` (and ``handover_s``) the whole-cycle
   centre serves for the rest of the stream wherever the running mean lags it, as it does
-  behind a drifting centre (:func:`drift_gate`).
+  behind a drifting centre (:func:`drift_gate`). With ``cycle_timing: turns`` the whole cycles
+  are timed at the stroke's turns, which need no centre (:func:`_turned`), not at crossings
+  around the centre, which a centre far behind a drift stops.
 
   With ``half_cycle_centre`` (and ``handover_s``), after a buffer shorter than
   ``HALF_CYCLE_BUFFER_S``, the centre and the position amplitude are, from the second
@@ -232,8 +234,10 @@ def running_centre(state: FeatureState, rate: float, config: FeatureConfig, with
     is off by ~0.2 amplitudes for seconds. The mean over a whole cycle is the centre of any
     periodic stroke, so once a cycle has been seen the centre starts there and hands over to
     the running mean linearly as the evidence grows to ``handover_s`` (none after a longer
-    buffer or a whole-trajectory calibration). With ``half_cycle_centre`` (and ``with_half_cycle``) the running mean gives way, before the
-    first whole cycle, to the mean of the half cycle between the turning points (:func:`half_cycle`).
+    buffer or a whole-trajectory calibration); with ``drift_gate`` the whole cycle's weight is at
+    least the gate's (:func:`drift_gate`), after a buffer only. With ``half_cycle_centre`` (and
+    ``with_half_cycle``) the running mean gives way, before the first whole cycle, to the mean of
+    the half cycle between the turning points (:func:`half_cycle`).
     """
     if config.handover_s is None:
         return state.centre2
@@ -412,10 +416,11 @@ def _whole_cycle(state: FeatureState, position: torch.Tensor, seen: torch.Tensor
                  config: FeatureConfig) -> dict:
     """The whole-cycle statistics after ``position [..., 3]`` (finite; ``seen [...]``: measured).
 
-    Half cycles are timed by the position on the running axis, relative to the current
-    centre, crossing from below -``CYCLE_LEVEL`` amplitudes to above +``CYCLE_LEVEL`` or
-    back: the hysteresis keeps noise from timing false crossings, and positions, unlike the
-    velocity, are precise enough there. The last two half cycles make a whole one, so its
+    Half cycles are timed by the position on the running axis: with ``cycle_timing:
+    crossings``, relative to the current centre, crossing from below -``CYCLE_LEVEL``
+    amplitudes to above +``CYCLE_LEVEL`` or back; with ``turns`` (:func:`_turned`), at each
+    turn, once back ``TURN_LEVEL`` amplitudes from the extreme. The hysteresis keeps noise from
+    timing false half cycles, and positions, unlike the velocity, are precise enough there. The last two half cycles make a whole one, so its
     mean is known from 1 to 1.5 cycles after the start and renewed every half cycle. The
     samples of a gap of up to ``CYCLE_GAP_S`` are counted as the straight line across it; a
     longer gap discards the half cycles being timed.
