@@ -85,7 +85,8 @@ def test_fine_tuning_may_change_the_features_and_saves_the_runs(tmp_path):
     the checkpoint it is served with."""
     shipped = TrainedEstimator.load()
     tuned = fine_tune(tmp_path, "trainer.supervised.lr=0.001", "model.features.handover_s=null",
-                      "model.features.half_cycle_centre=false", "model.features.harmonic_centre=false")
+                      "model.features.half_cycle_centre=false", "model.features.harmonic_centre=false",
+                      "model.features.drift_gate=false")
     assert shipped.config.features.handover_s == 20.0 and shipped.config.features.half_cycle_centre is True
     assert tuned.config.features.handover_s is None and tuned.config.features.half_cycle_centre is False
     assert network_of(tuned.config) == network_of(shipped.config)
