@@ -25,6 +25,14 @@ def oscillation(seconds=12.0, rate=100.0, frequency=0.8, amplitude=0.12, seed=0,
     return positions + rng.normal(0, 0.001, positions.shape)
 
 
+def served_with(**features) -> TrainedEstimator:
+    """The shipped estimator served with these ``model.features`` options."""
+    estimator = TrainedEstimator.load()
+    for name, value in features.items():
+        setattr(estimator.config.features, name, value)
+    return estimator
+
+
 def composed(*overrides):
     """The root config composed as the entry point composes it, with ``overrides``."""
     GlobalHydra.instance().clear()

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from helpers import oscillation, untrained
+from helpers import oscillation, served_with, untrained
 
 from phase_rl.modules.lstm import TrainedEstimator
 from phase_rl.serving.online import OnlinePhaseEstimator, _on_input_times, _resample
@@ -15,14 +15,6 @@ from phase_rl.serving.step import estimate_offline
 
 SHIPPED = TrainedEstimator.load()
 TOLERANCE = 1e-5  # rad
-
-
-def served_with(**features) -> TrainedEstimator:
-    """The shipped estimator served with these ``model.features`` options."""
-    estimator = TrainedEstimator.load()
-    for name, value in features.items():
-        setattr(estimator.config.features, name, value)
-    return estimator
 
 
 def markers(seconds: float, rate: float = 100.0) -> np.ndarray:

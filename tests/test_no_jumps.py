@@ -15,6 +15,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from helpers import served_with
 from scipy.stats import binomtest
 
 from phase_rl.serving.online import OnlinePhaseEstimator
@@ -157,12 +158,9 @@ def test_a_diagonal_stroke_after_a_short_buffer_keeps_its_orientation(seed):
     assert np.abs(np.angle(np.exp(1j * (offset - np.median(offset))))).max() < 2.0
 
 
-def served_with(**features) -> OnlinePhaseEstimator:
-    """The shipped estimator, streamed, with these ``model.features`` options."""
-    online = OnlinePhaseEstimator.from_checkpoint(backend="torch")
-    for name, value in features.items():
-        setattr(online.estimator.config.features, name, value)
-    return online
+def streamed_with(**features) -> OnlinePhaseEstimator:
+    """The shipped estimator, streamed after a 200-sample buffer, with these ``model.features`` options."""
+    return OnlinePhaseEstimator(served_with(**features), calibration_samples=200, backend="torch")
 
 
 def census_sign_test(change: OnlinePhaseEstimator, baseline: OnlinePhaseEstimator, seed: int,
@@ -188,7 +186,7 @@ def test_the_buffer_statistics_start_fails_no_more_strokes():
     """Record 054's guard (iii): on 200 fresh strokes, the running amplitudes started from the
     buffer's (``model.features.buffer_statistics``, record 051) do not fail the property on
     significantly more strokes than started from the priors."""
-    assert census_sign_test(served_with(), served_with(buffer_statistics=False), 20270103, "greater") >= 0.05
+    assert census_sign_test(streamed_with(), streamed_with(buffer_statistics=False), 20270103, "greater") >= 0.05
 
 
 @pytest.mark.slow
@@ -196,7 +194,7 @@ def test_the_drift_gate_fails_fewer_strokes():
     """Record 058's criterion (i): on 1000 fresh strokes, the drift gate on the whole-cycle centre
     (``model.features.drift_gate``) fails the property on significantly fewer strokes than the
     plain hand-over to the running mean (both with the cycles timed by crossings, as then)."""
-    gated, plain = served_with(drift_gate=True, cycle_timing="crossings"), served_with(drift_gate=False, cycle_timing="crossings")
+    gated, plain = streamed_with(drift_gate=True, cycle_timing="crossings"), streamed_with(drift_gate=False, cycle_timing="crossings")
     assert census_sign_test(gated, plain, 20270303, "less", count=1000) < 0.05
 
 
@@ -205,5 +203,5 @@ def test_the_turns_fail_fewer_strokes():
     """Record 060's criterion (i): on 1000 fresh strokes, whole cycles timed at the turns
     (``model.features.cycle_timing: turns``) fail the property on significantly fewer strokes
     than timed by crossings around the centre, with the drift gate on."""
-    turns, crossings = served_with(cycle_timing="turns"), served_with(cycle_timing="crossings")
+    turns, crossings = streamed_with(cycle_timing="turns"), streamed_with(cycle_timing="crossings")
     assert census_sign_test(turns, crossings, 20270403, "less", count=1000) < 0.05

@@ -386,6 +386,15 @@ CYCLE_GAP_S = 0.25  # a longer gap discards the half cycles being timed
 HALF_CYCLE_BUFFER_S = 1.0  # after a calibration buffer this long or longer, no half-cycle centre
 
 
+def whole_cycle_evidence(config: FeatureConfig, rate: float) -> float:
+    """The evidence up to which the whole cycles are timed: the hand-over's end (``handover_s``),
+    or, with ``drift_gate``, the whole stream after a buffer; never after a whole-trajectory
+    calibration (``UNCALIBRATED_EVIDENCE``) nor without ``handover_s`` (0)."""
+    if config.handover_s is None:
+        return 0.0
+    return UNCALIBRATED_EVIDENCE if config.drift_gate else min(config.handover_s * rate, UNCALIBRATED_EVIDENCE)
+
+
 def _in_handover(state: FeatureState, rate: float, config: FeatureConfig) -> bool:
     """Whether any entry may still need the whole-cycle centre. Once every entry's evidence is
     past the hand-over its weight is 0 for good, and the eager step skips its ~35 operations;
@@ -394,8 +403,7 @@ def _in_handover(state: FeatureState, rate: float, config: FeatureConfig) -> boo
         return False
     if torch.jit.is_tracing() or torch.compiler.is_compiling() or torch.onnx.is_in_onnx_export():
         return True
-    limit = UNCALIBRATED_EVIDENCE if config.drift_gate else min(config.handover_s * rate, UNCALIBRATED_EVIDENCE)
-    return bool((state.evidence < limit).any())
+    return bool((state.evidence < whole_cycle_evidence(config, rate)).any())
 
 
 def _fitting(state: FeatureState, rate: float, config: FeatureConfig) -> bool:

@@ -37,6 +37,7 @@ from phase_rl.signal.features import (
     UNCALIBRATED_EVIDENCE,
     FeatureState,
     feature_step,
+    whole_cycle_evidence,
 )
 
 _FIELDS = ("last_position", "gap", "frame", "centre", "centre2", "covariance", "axis", "mean_square",
@@ -100,6 +101,7 @@ class _Loop:
         self.rate, self.config = rate, config
         self.exponential = 1.0 - math.exp(-1.0 / (config.time_constant_s * rate))
         self.handover = None if config.handover_s is None else config.handover_s * rate
+        self.cycles_until = whole_cycle_evidence(config, rate)
 
     def run(self, positions: np.ndarray, features: np.ndarray, valid: np.ndarray) -> None:
         """Advance over ``positions [T, 3]``, writing ``features [T, 6]`` and ``valid [T]``."""
@@ -137,8 +139,7 @@ class _Loop:
         centre = [c + seen_w * (s - c) for c, s in zip(self.centre, safe)]
         w2 = alpha2 if seen else 0.0
         centre2 = [c2 + w2 * (c - c2) for c, c2 in zip(centre, self.centre2)]
-        limit = UNCALIBRATED_EVIDENCE if self.config.drift_gate else min(self.handover or 0.0, UNCALIBRATED_EVIDENCE)
-        if self.handover is not None and self.evidence < limit:
+        if self.evidence < self.cycles_until:
             self._whole_cycle(safe, seen)
         self.centre, self.centre2, self.evidence = centre, centre2, evidence
         running = self._running_centre()
